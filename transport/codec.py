@@ -1,0 +1,598 @@
+"""msgpack codec of the rospo-agents messages, validated at the boundary (DESIGN.md, "Zenoh").
+
+Sans-I/O: bytes in, dict out (and back). Every message kind has one schema, written as data in
+:data:`SCHEMAS` (field name -> :class:`Field`). From that data this module derives, once at
+import, a validator function per kind (generated Python source, so that a decode costs one
+``msgpack.unpackb`` plus straight-line checks, not a loop of per-field calls) and the JSON
+schemas the MCAP recorder stores (:func:`json_schema`).
+
+Rules shared by all kinds (unless a schema says otherwise):
+
+- the payload is a msgpack map with string keys, at most :data:`MAX_PAYLOAD_BYTES`;
+- ``"v"`` is the schema version, exactly ``1``; ``"k"`` the tick (int >= 0); ``"t"`` rig time in
+  seconds (finite);
+- floats must be finite (an int is accepted where a float is expected); a ``vec2`` is a list of
+  two finite numbers (world frame, SI units);
+- keys the schema does not know are kept untouched (forward compatibility);
+- optional fields with a default are filled in on decode (``meas.tau`` = 0.0).
+
+Anything else raises :class:`MessageError` whose ``reason`` is a short, bounded string such as
+``"missing field 'f'"``, suitable as a counter key (:class:`RejectCounter`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024
+# Nesting bound of free-form payload parts (fault specs): deep enough for any real spec,
+# shallow enough that a hostile payload cannot exhaust the Python stack.
+MAX_NESTING = 16
+
+
+class MessageError(ValueError):
+    """A payload or message that does not satisfy its schema; ``reason`` is a short string."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+# --- schema vocabulary ---------------------------------------------------------------------------
+
+_ABSENT = object()
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of a message schema.
+
+    ``type`` is a name from :data:`TYPES`; ``nullable`` allows ``None``; ``required=False``
+    lets the key be absent, in which case ``default`` (if given; immutable, it is shared) is
+    filled in on decode.
+    """
+
+    type: str
+    nullable: bool = False
+    required: bool = True
+    default: Any = _ABSENT
+
+
+def required(type_: str) -> Field:
+    """A field that must be present with a value of ``type_``."""
+    return Field(type_)
+
+
+def nullable(type_: str) -> Field:
+    """A field that must be present; its value is ``type_`` or ``None`` (not yet estimated)."""
+    return Field(type_, nullable=True)
+
+
+def optional(type_: str, default: Any = _ABSENT) -> Field:
+    """A field that may be absent; ``default`` is filled in on decode if given."""
+    return Field(type_, required=False, default=default)
+
+
+#: Type names -> what they accept (the text is used in reasons and in the JSON schemas).
+TYPES: dict[str, str] = {
+    "version": "schema version 1",
+    "int": "int",
+    "tick": "int >= 0",
+    "pos_int": "int >= 1",
+    "float": "finite float",
+    "str": "str",
+    "bool": "bool",
+    "vec2": "vec2",
+    "vec2_list": "list of vec2",
+    "float_list": "list of finite floats",
+    "id_map_vec2": "map agent id -> vec2 or null",
+    "id_map_float": "map agent id -> float or null",
+    "aux_map": "map str -> float or list of floats",
+    "nested": "map of numbers, strings, bools, lists and maps",
+}
+
+_HEADER: dict[str, Field] = {
+    "v": required("version"),
+    "k": required("tick"),
+    "t": required("float"),
+}
+_CTL_HEADER: dict[str, Field] = {
+    "v": required("version"),
+    "k": optional("tick"),
+    "t": optional("float"),
+}
+
+#: One schema per message kind (the kinds are those of :mod:`transport.keys`).
+SCHEMAS: dict[str, dict[str, Field]] = {
+    "meas": {
+        **_HEADER,
+        "f": required("vec2"),  # N, world frame
+        "vel": required("vec2"),  # m/s, contact point velocity
+        "tau": optional("float", default=0.0),  # N m
+        "wall": optional("float"),  # sender's time.time() at publish, s
+    },
+    "truth": {
+        **_HEADER,
+        "p_c": required("vec2"),
+        "theta": required("float"),
+        "v_c": required("vec2"),
+        "omega": required("float"),
+        "contacts": required("vec2_list"),
+        "m": required("float"),
+        "J": required("float"),
+        "z_c": optional("vec2"),
+        "z": optional("vec2_list"),
+    },
+    "share": {
+        **_HEADER,
+        "vel": required("vec2"),  # i's contact velocity at tick k, m/s
+        "deg": required("pos_int"),
+        "zij": required("id_map_vec2"),  # i's raw edge estimates toward each neighbour
+        "z": nullable("vec2"),
+        "xf": nullable("vec2"),
+        "xeta": nullable("float"),
+        "omega": nullable("float"),
+        "aux": optional("aux_map"),  # extra consensus states of robust variants
+    },
+    "estimate": {
+        **_HEADER,
+        "omega": nullable("float"),
+        "z": nullable("vec2"),
+        "z_c": nullable("vec2"),
+        "J": nullable("float"),
+        "m": nullable("float"),
+        "v_c": nullable("vec2"),
+        "f_mean": nullable("vec2"),
+        "eta": nullable("float"),
+        "d": nullable("id_map_float"),
+        "phase": required("str"),
+        "lat_ms": optional("float"),  # measurement -> estimate latency
+        "stale": optional("tick"),
+        "late": optional("bool"),
+    },
+    "command": {
+        **_HEADER,
+        "f": required("vec2"),  # force command, world frame, N
+    },
+    "status": {
+        **_HEADER,
+        "rotor_hz": required("float_list"),
+        "servo_rad": required("float_list"),
+        "battery_v": nullable("float"),
+        "armed": required("bool"),
+        "fault": nullable("str"),
+        "rig": required("str"),
+    },
+    "faults": {
+        **_CTL_HEADER,
+        "spec": required("nested"),
+    },
+    "stop": {
+        **_CTL_HEADER,
+        "reason": required("str"),
+    },
+}
+
+KINDS = frozenset(SCHEMAS)
+
+
+# --- checks used by the generated validators -----------------------------------------------------
+# The generated code tests the exact classes msgpack produces first (cheap identity tests) and
+# falls back to these for subclasses a local encoder may hand us (numpy.float64, IntEnum).
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _num(x: Any) -> bool:
+    cls = x.__class__
+    if cls is float:
+        return x - x == 0.0  # false for NaN and +-inf
+    return cls is int or _is_num(x)
+
+
+def _is_vec2(x: Any) -> bool:
+    if isinstance(x, (list, tuple)) and len(x) == 2:
+        a, b = x
+        return _num(a) and _num(b)
+    return False
+
+
+def _is_vec2_list(x: Any) -> bool:
+    cls = x.__class__
+    if cls is not list and cls is not tuple:
+        return False
+    for item in x:
+        if item.__class__ is list and len(item) == 2:
+            a, b = item
+            if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
+                continue
+        if not _is_vec2(item):
+            return False
+    return True
+
+
+def _is_float_list(x: Any) -> bool:
+    cls = x.__class__
+    if cls is not list and cls is not tuple:
+        return False
+    for item in x:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
+        if not ((item.__class__ is float and item - item == 0.0) or _num(item)):
+            return False
+    return True
+
+
+def _is_agent_id(key: Any) -> bool:
+    # Same spelling rule as transport.keys: decimal, no sign, no leading zero.
+    return key.__class__ is str and key.isascii() and key.isdigit() and key[0] != "0"
+
+
+def _is_id_map_vec2(x: Any) -> bool:
+    if x.__class__ is not dict:
+        return False
+    for key, value in x.items():
+        if not _is_agent_id(key):
+            return False
+        if value is None:
+            continue
+        if value.__class__ is list and len(value) == 2:
+            a, b = value
+            if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
+                continue
+        if not _is_vec2(value):
+            return False
+    return True
+
+
+def _is_id_map_float(x: Any) -> bool:
+    if x.__class__ is not dict:
+        return False
+    for key, value in x.items():
+        if not _is_agent_id(key):
+            return False
+        if value is None or (value.__class__ is float and value - value == 0.0):
+            continue
+        if not _num(value):
+            return False
+    return True
+
+
+def _is_aux_map(x: Any) -> bool:
+    if x.__class__ is not dict:
+        return False
+    for key, value in x.items():
+        if key.__class__ is not str or not (_num(value) or _is_float_list(value)):
+            return False
+    return True
+
+
+def _is_nested_value(x: Any, depth: int) -> bool:
+    cls = x.__class__
+    if cls is str or cls is bool or _num(x):
+        return True
+    if depth >= MAX_NESTING:
+        return False
+    if cls is list or cls is tuple:
+        return all(_is_nested_value(item, depth + 1) for item in x)
+    if cls is dict:
+        return all(
+            key.__class__ is str and _is_nested_value(value, depth + 1)
+            for key, value in x.items()
+        )
+    return False
+
+
+def _is_nested(x: Any) -> bool:
+    return x.__class__ is dict and _is_nested_value(x, 0)
+
+
+# Expression over the local name `x` for each type; simple scalars are inlined.
+_CHECK_EXPR: dict[str, str] = {
+    "version": "x.__class__ is int and x == 1",
+    "int": "(x.__class__ is int or _is_int(x))",
+    "tick": "(x.__class__ is int or _is_int(x)) and x >= 0",
+    "pos_int": "(x.__class__ is int or _is_int(x)) and x >= 1",
+    "float": "((x.__class__ is float and x - x == 0.0) or x.__class__ is int or _is_num(x))",
+    "str": "x.__class__ is str",
+    "bool": "x.__class__ is bool",
+    # Fast path for what msgpack produces (a list of two floats); _is_vec2 for the rest.
+    "vec2": (
+        "(x.__class__ is list and len(x) == 2 and (a := x[0]).__class__ is float"
+        " and (b := x[1]).__class__ is float and a - a == 0.0 and b - b == 0.0)"
+        " or _is_vec2(x)"
+    ),
+    "vec2_list": "_is_vec2_list(x)",
+    "float_list": "_is_float_list(x)",
+    "id_map_vec2": "_is_id_map_vec2(x)",
+    "id_map_float": "_is_id_map_float(x)",
+    "aux_map": "_is_aux_map(x)",
+    "nested": "_is_nested(x)",
+}
+assert set(_CHECK_EXPR) == set(TYPES)
+
+_GENERATED_GLOBALS: dict[str, Any] = {
+    "_E": MessageError,
+    "_ABSENT": _ABSENT,
+    "_is_int": _is_int,
+    "_is_num": _is_num,
+    "_is_vec2": _is_vec2,
+    "_is_vec2_list": _is_vec2_list,
+    "_is_float_list": _is_float_list,
+    "_is_id_map_vec2": _is_id_map_vec2,
+    "_is_id_map_float": _is_id_map_float,
+    "_is_aux_map": _is_aux_map,
+    "_is_nested": _is_nested,
+}
+
+
+def _type_reason(name: str, spec: Field) -> str:
+    if spec.type == "version":
+        return "unsupported version"
+    what = TYPES[spec.type]
+    return f"field {name!r}: expected {what}{' or null' if spec.nullable else ''}"
+
+
+def _validator_source(kind: str, schema: Mapping[str, Field]) -> tuple[str, dict[str, Any]]:
+    """Python source of ``validate_<kind>(m, fill)`` (raises MessageError or returns None) and
+    the defaults it fills in, to be bound as ``_DEFAULTS_<kind>``."""
+    lines = [
+        f"def validate_{kind}(m, fill):",
+        "    if m.__class__ is not dict:",
+        "        raise _E('not a map')",
+    ]
+    defaults: dict[str, Any] = {}
+    for name, spec in schema.items():
+        check = _CHECK_EXPR[spec.type]
+        if spec.nullable:
+            check = f"x is None or ({check})"
+        type_reason = _type_reason(name, spec)
+        if spec.required:
+            lines += [
+                "    try:",
+                f"        x = m[{name!r}]",
+                "    except KeyError:",
+                f"        raise _E({f'missing field {name!r}'!r}) from None",
+                f"    if not ({check}):",
+                f"        raise _E({type_reason!r})",
+            ]
+        else:
+            lines += [
+                f"    x = m.get({name!r}, _ABSENT)",
+                "    if x is _ABSENT:",
+            ]
+            if spec.default is _ABSENT:
+                lines.append("        pass")
+            else:
+                defaults[name] = spec.default
+                lines += [
+                    "        if fill:",
+                    f"            m[{name!r}] = _DEFAULTS_{kind}[{name!r}]",
+                ]
+            lines += [
+                f"    elif not ({check}):",
+                f"        raise _E({type_reason!r})",
+            ]
+    return "\n".join(lines) + "\n", defaults
+
+
+def _compile_validators() -> dict[str, Any]:
+    validators = {}
+    for kind, schema in SCHEMAS.items():
+        source, defaults = _validator_source(kind, schema)
+        _GENERATED_GLOBALS[f"_DEFAULTS_{kind}"] = defaults
+        code = compile(source, f"<rospo codec validator {kind}>", "exec")
+        exec(code, _GENERATED_GLOBALS)
+        validators[kind] = _GENERATED_GLOBALS[f"validate_{kind}"]
+    return validators
+
+
+_VALIDATORS = _compile_validators()
+
+_unpackb = msgpack.unpackb
+_packb = msgpack.packb
+
+
+# --- API -----------------------------------------------------------------------------------------
+
+
+def validate(kind: str, msg: Any) -> None:
+    """Check ``msg`` against the schema of ``kind`` without changing it; raise MessageError."""
+    try:
+        validator = _VALIDATORS[kind]
+    except KeyError:
+        raise MessageError(f"unknown kind {kind!r}") from None
+    validator(msg, False)
+
+
+def encode(kind: str, msg: Mapping[str, Any]) -> bytes:
+    """Validate ``msg`` as a ``kind`` message and pack it to msgpack bytes.
+
+    ``"v": 1`` is added when absent. Raises :class:`MessageError` when the message does not fit
+    its schema, cannot be packed, or packs to more than :data:`MAX_PAYLOAD_BYTES` — all bugs of
+    the sender, caught before they reach the network.
+    """
+    if not isinstance(msg, Mapping):
+        raise MessageError("not a map")
+    if "v" not in msg:
+        msg = {"v": SCHEMA_VERSION, **msg}
+    elif not isinstance(msg, dict):
+        msg = dict(msg)
+    validate(kind, msg)
+    try:
+        payload = _packb(msg, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise MessageError(f"cannot pack: {exc}") from None
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("payload too large")
+    return payload
+
+
+def decode(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """Unpack and validate a ``kind`` payload; return the message dict (defaults filled in).
+
+    Raises :class:`MessageError` for oversize payloads, msgpack garbage, non-map payloads,
+    a wrong version, missing fields, wrong types, NaN/inf and wrong vector lengths.
+    """
+    try:
+        validator = _VALIDATORS[kind]
+    except KeyError:
+        raise MessageError(f"unknown kind {kind!r}") from None
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("payload too large")
+    try:
+        msg = _unpackb(payload, raw=False)
+    except Exception:
+        # msgpack raises a zoo of types (ExtraData, FormatError, StackError,
+        # UnicodeDecodeError, ValueError for non-str map keys...): all mean "not our bytes".
+        raise MessageError("bad msgpack") from None
+    validator(msg, True)
+    return msg
+
+
+class RejectCounter:
+    """Counts rejected inputs per reason; logs the first of each reason as a warning.
+
+    Later occurrences go to debug level so that a misbehaving sender at 500 Hz cannot flood the
+    log, while the counts stay exact (``counts``, ``total``).
+    """
+
+    def __init__(self, what: str = "message") -> None:
+        self.what = what
+        self.counts: Counter[str] = Counter()
+
+    def add(self, reason: str, detail: str = "") -> None:
+        """Count one rejection for ``reason`` (``detail`` is only logged, never counted)."""
+        self.counts[reason] += 1
+        n = self.counts[reason]
+        if n == 1:
+            log.warning("rejected %s: %s%s (further ones logged at debug level)",
+                        self.what, reason, f" ({detail})" if detail else "")
+        else:
+            log.debug("rejected %s: %s%s [%d]", self.what, reason,
+                      f" ({detail})" if detail else "", n)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.counts)
+
+
+def decode_or_count(
+    kind: str, payload: bytes | bytearray | memoryview, rejects: RejectCounter, source: str = ""
+) -> dict[str, Any] | None:
+    """:func:`decode`, but a bad payload is counted in ``rejects`` (as ``"<kind>: <reason>"``)
+    and ``None`` returned, so that the caller's loop carries on."""
+    try:
+        return decode(kind, payload)
+    except MessageError as exc:
+        rejects.add(f"{kind}: {exc.reason}", source)
+        return None
+
+
+# --- JSON schemas (for the MCAP recorder / Foxglove) ---------------------------------------------
+
+_NUMBER = {"type": "number"}
+_VEC2 = {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2}
+_JSON_TYPES: dict[str, dict[str, Any]] = {
+    "version": {"type": "integer", "const": SCHEMA_VERSION},
+    "int": {"type": "integer"},
+    "tick": {"type": "integer", "minimum": 0},
+    "pos_int": {"type": "integer", "minimum": 1},
+    "float": _NUMBER,
+    "str": {"type": "string"},
+    "bool": {"type": "boolean"},
+    "vec2": _VEC2,
+    "vec2_list": {"type": "array", "items": _VEC2},
+    "float_list": {"type": "array", "items": _NUMBER},
+    "id_map_vec2": {
+        "type": "object",
+        "additionalProperties": {"anyOf": [_VEC2, {"type": "null"}]},
+    },
+    "id_map_float": {
+        "type": "object",
+        "additionalProperties": {"type": ["number", "null"]},
+    },
+    "aux_map": {
+        "type": "object",
+        "additionalProperties": {"anyOf": [_NUMBER, {"type": "array", "items": _NUMBER}]},
+    },
+    "nested": {"type": "object"},
+}
+assert set(_JSON_TYPES) == set(TYPES)
+
+
+def json_schema(kind: str) -> dict[str, Any]:
+    """JSON Schema (draft 2020-12) of a ``kind`` message as recorded in JSON (DESIGN.md, Files)."""
+    try:
+        schema = SCHEMAS[kind]
+    except KeyError:
+        raise MessageError(f"unknown kind {kind!r}") from None
+    properties: dict[str, Any] = {}
+    for name, spec in schema.items():
+        prop = dict(_JSON_TYPES[spec.type])
+        prop["description"] = TYPES[spec.type]
+        if spec.nullable:
+            prop = {"anyOf": [prop, {"type": "null"}], "description": prop["description"]}
+        if spec.default is not _ABSENT:
+            prop["default"] = spec.default
+        properties[name] = prop
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": f"rospo.{kind}",
+        "type": "object",
+        "properties": properties,
+        "required": [name for name, spec in schema.items() if spec.required],
+        "additionalProperties": True,
+    }
+
+
+# --- examples ------------------------------------------------------------------------------------
+
+_EXAMPLES: dict[str, dict[str, Any]] = {
+    "meas": {"v": 1, "k": 1200, "t": 2.4, "f": [1.25, -0.5], "vel": [0.01, 0.02], "tau": 0.0,
+             "wall": 1718000000.125},
+    "truth": {"v": 1, "k": 1200, "t": 2.4, "p_c": [0.1, 0.2], "theta": 0.3, "v_c": [0.01, 0.0],
+              "omega": 0.9, "contacts": [[0.5, 0.0], [0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]],
+              "m": 5.3, "J": 0.61, "z_c": [0.0, 0.1],
+              "z": [[0.5, -0.1], [0.0, 0.4], [-0.5, -0.1], [0.0, -0.6]]},
+    "share": {"v": 1, "k": 1200, "t": 2.4, "vel": [0.01, 0.02], "deg": 2,
+              "zij": {"1": [0.5, 0.1], "3": None}, "z": [0.1, 0.2], "xf": [0.3, -0.1],
+              "xeta": 0.02, "omega": 0.9, "aux": {"w": 0.5, "hist": [0.1, 0.2, 0.3]}},
+    "estimate": {"v": 1, "k": 1200, "t": 2.4, "omega": 0.9, "z": [0.1, 0.2], "z_c": [0.0, 0.1],
+                 "J": 0.61, "m": 5.3, "v_c": [0.0, 0.0], "f_mean": [0.1, 0.0], "eta": 0.02,
+                 "d": {"1": 0.7, "3": None}, "phase": "mass", "lat_ms": 0.4, "stale": 0,
+                 "late": False},
+    "command": {"v": 1, "k": 1200, "t": 2.4, "f": [0.8, -0.2]},
+    "status": {"v": 1, "k": 1200, "t": 2.4, "rotor_hz": [40.0, 41.5, 39.0, 40.2],
+               "servo_rad": [0.1, -0.2, 0.0, 0.3], "battery_v": 15.8, "armed": False,
+               "fault": None, "rig": "sim"},
+    "faults": {"v": 1, "spec": {"default": {"delay": "5ms", "drop": 0.05},
+                                "link": [{"from": 1, "to": 2, "drop": 0.5, "reorder": True}]}},
+    "stop": {"v": 1, "k": 15000, "t": 30.0, "reason": "duration reached"},
+}
+assert set(_EXAMPLES) == KINDS
+
+
+def example(kind: str) -> dict[str, Any]:
+    """A fresh, valid ``kind`` message (documentation of the schema, tests, benchmarks)."""
+    try:
+        return msgpack.unpackb(msgpack.packb(_EXAMPLES[kind]))  # a deep copy
+    except KeyError:
+        raise MessageError(f"unknown kind {kind!r}") from None
