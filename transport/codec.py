@@ -142,6 +142,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "xf": nullable("vec2"),
         "xeta": nullable("float"),
         "omega": nullable("float"),
+        "ready": optional("tick"),  # readiness hop count (see agents/estimator/messages.py)
         "aux": optional("aux_map"),  # extra consensus states of robust variants
     },
     "estimate": {

@@ -1,0 +1,300 @@
+"""One agent's estimator: all 11 stages, holding only agent i's own state.
+
+Each tick k the caller passes agent i's measurement and whatever neighbour messages have arrived
+since the last tick; the step returns the message to share and the estimates. No I/O, clocks or
+threads: the same object runs inside a live agent process and inside offline replay.
+
+Time alignment. Neighbour j's share of tick k_j carries v_j(k_j); stage 1 pairs it with agent i's
+own v_i(k_j) from a short history, never with a newer one. Consensus and centroid states of the
+neighbours are the ones of their last share (k-1 on an ideal network). With rotation compensation,
+everything that rotates with the body — neighbours' ẑ_j, edge vectors — is brought to the current
+tick by the rigid rotation ω̂Δt before use, so staleness costs no lag.
+
+Phases: "kinematic" (edges learning d_ij) → "centroid" (edges ready, ẑ_i settling) → "dynamic"
+(observer of z_C, J running) → "complete" (mass available).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter, deque
+from collections.abc import Iterable, Sequence
+from operator import attrgetter
+
+from agents.estimator.centroid import centroid_step
+from agents.estimator.config import EstimatorConfig
+from agents.estimator.consensus import CascadedConsensus
+from agents.estimator.edge import EdgeEstimator
+from agents.estimator.mass import DifferencedMassRegression, FilteredMassRegression
+from agents.estimator.messages import Estimate, Measurement, Share
+from agents.estimator.observer import KalmanCoMObserver, ThesisCoMObserver
+from agents.estimator.omega import RateTracker
+from agents.estimator.planar import ZERO, Vec2, rotate
+from agents.estimator.velocity import com_velocity
+
+log = logging.getLogger(__name__)
+
+HISTORY_TICKS = 500  # own-velocity / edge-vector history for tick pairing (1 s at 500 Hz)
+_MISSING = object()
+_SHARE_ORDER = attrgetter("sender", "k")
+_NO_EDGES: dict[int, Vec2 | None] = {}
+
+
+class AgentEstimator:
+    """The decentralized estimator of agent `agent_id`.
+
+    neighbours: ids of its graph neighbours (it may lose and regain them later)
+    n_agents:   n, assumed known (f̃ = n f_mean, η̃ = n mean η)
+    """
+
+    def __init__(self, agent_id: int, neighbours: Iterable[int], n_agents: int,
+                 config: EstimatorConfig) -> None:
+        self.i = agent_id
+        self.n = n_agents
+        self.cfg = config
+        self.neighbours: list[int] = sorted(neighbours)
+        self._neighbour_set = set(self.neighbours)
+        self.edges: dict[int, EdgeEstimator] = {j: EdgeEstimator(config) for j in self.neighbours}
+        self.views: dict[int, Share] = {}
+        self.counters: dict[int, Counter[str]] = {j: Counter() for j in self.neighbours}
+        self._hist: dict[int, tuple[float, Vec2]] = {}
+        self._zij_hist: dict[int, dict[int, Vec2 | None]] = {}
+        self._hist_order: deque[int] = deque()
+        self.k: int | None = None
+        self.t: float | None = None
+        self.z: Vec2 = ZERO
+        self.consensus: CascadedConsensus | None = None
+        self._u_prev: tuple[float, float, float] | None = None
+        self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
+        self.omega_raw: float | None = None
+        self._omega_sample_t: float | None = None
+        self.edges_ready_at: float | None = None
+        self.ready_hops = 0
+        self.network_ready_at: float | None = None
+        self.observer: KalmanCoMObserver | ThesisCoMObserver | None = None
+        self.mass: FilteredMassRegression | DifferencedMassRegression | None = None
+        self._observer_reported = False
+        self._obs_cache: tuple[float, Vec2 | None, float | None] = (-1.0, None, None)
+
+    # -- graph changes (live: a neighbour crashed, froze or came back) ---------------------------
+    def drop_neighbour(self, j: int) -> None:
+        if j in self.neighbours:
+            self.neighbours.remove(j)
+            self._neighbour_set.discard(j)
+            self.views.pop(j, None)
+            log.info("agent %d: edge to %d dropped", self.i, j)
+
+    def add_neighbour(self, j: int) -> None:
+        if j not in self.neighbours:
+            self.neighbours.append(j)
+            self.neighbours.sort()
+            self._neighbour_set.add(j)
+            # The edge geometry is rigid: keep what was learnt, restart the fit segment.
+            self.edges.setdefault(j, EdgeEstimator(self.cfg))
+            self.counters.setdefault(j, Counter())
+            log.info("agent %d: edge to %d restored", self.i, j)
+
+    @property
+    def degree(self) -> int:
+        return len(self.neighbours)
+
+    # -- the step --------------------------------------------------------------------------------
+    def step(self, meas: Measurement, inbox: Sequence[Share]) -> tuple[Share, Estimate]:
+        cfg = self.cfg
+        k, t = meas.k, meas.t
+        dt = t - self.t if self.t is not None else cfg.ts
+        self._remember(k, t, meas.vel)
+        if inbox:
+            self._receive(inbox)
+        deg = len(self.neighbours)
+        omega_prev = self.omega_tracker.at(t)
+        rot_rate = omega_prev if (cfg.rotation_compensation and omega_prev is not None) else 0.0
+        rot_cache: dict[float, tuple[float, float]] = {}
+
+        def rotated(v: Vec2, age: float) -> Vec2:
+            """v brought forward by the rigid rotation over `age` seconds."""
+            cs = rot_cache.get(age)
+            if cs is None:
+                a = rot_rate * age
+                cs = rot_cache[age] = (math.cos(a), math.sin(a))
+            c, s = cs
+            return (c * v[0] - s * v[1], s * v[0] + c * v[1])
+
+        # One pass over the neighbours: stage 4 (raw and antisymmetric edge vectors), the
+        # centroid terms of stage 5, the per-edge ω of stage 6, and the readiness hop count.
+        raw: dict[int, Vec2 | None] = {}
+        heard: list[tuple[float, Share]] = []
+        terms = []
+        omegas = []
+        sample_t = None
+        all_ready = deg > 0
+        hops = self.n
+        for j in self.neighbours:
+            edge = self.edges[j]
+            e_raw = raw[j] = edge.z_at(t)
+            if not edge.ready:
+                all_ready = False
+            elif edge.omega is not None:
+                omegas.append(edge.omega)
+            if edge.last_t is not None and (sample_t is None or edge.last_t > sample_t):
+                sample_t = edge.last_t
+            view = self.views.get(j)
+            if view is None:
+                hops = 0
+                continue
+            if view.ready < hops:
+                hops = view.ready
+            w = 1.0 / (1.0 + (deg if deg > view.deg else view.deg))
+            heard.append((w, view))
+            e = self._antisymmetric_edge(j, view, e_raw, t)
+            if view.z is not None and e is not None:
+                terms.append((w, rotated(view.z, t - view.t) if rot_rate else view.z, e))
+        self._zij_hist[k] = raw
+
+        # Stage 5: centroid, with every state brought to this tick by the rigid rotation.
+        own = rotated(self.z, dt) if rot_rate else self.z
+        self.z = z = centroid_step(own, terms, cfg.centroid_leak)
+
+        # Stage 6: ω from the edges, when they brought a new sample.
+        new_omega = bool(omegas) and sample_t != self._omega_sample_t
+        if new_omega and sample_t is not None:
+            self.omega_raw = sum(omegas) / len(omegas)
+            self._omega_sample_t = sample_t
+            self.omega_tracker.update(sample_t, self.omega_raw)
+        omega_hat = self.omega_tracker.at(t)
+
+        # Stages 7-8: dynamic average consensus of (f_i, η_i), η_i = ẑ_i⊥ᵀ f_i + τ_i.
+        f = meas.f
+        r = (f[0], f[1], -z[1] * f[0] + z[0] * f[1] + meas.tau)
+        cons = self.consensus
+        if cons is None:
+            cons = self.consensus = CascadedConsensus(cfg.consensus_order, r)
+        else:
+            cons.step(r, [(w, view.consensus) for w, view in heard])
+        mean = cons.value
+        n = self.n
+        f_mean = (mean[0], mean[1])
+        f_total = (n * mean[0], n * mean[1])
+        eta_total = n * mean[2]
+
+        # Phase gates: own edges ready, then every agent's (hop count, see Share.ready), then
+        # settling of the centroid.
+        if self.edges_ready_at is None and all_ready:
+            self.edges_ready_at = t
+        self.ready_hops = 0 if self.edges_ready_at is None else min(n, 1 + hops)
+        if self.network_ready_at is None and self.ready_hops >= n:
+            self.network_ready_at = t
+        centroid_ok = self.network_ready_at is not None and \
+            t - self.network_ready_at >= cfg.centroid_settle_s
+
+        # Stage 9: observer of z_C and J.
+        if centroid_ok and self.observer is None and omega_hat is not None:
+            self.observer = self._new_observer(omega_hat)
+        obs = self.observer
+        if obs is not None and omega_hat is not None:
+            if self._u_prev is not None:
+                obs.step(self.omega_raw if new_omega else None, omega_hat, self._u_prev, dt)
+            if not self._observer_reported and obs.elapsed >= cfg.observer_min_s and \
+                    obs.inertia_rel_std < cfg.observer_report_std:
+                self._observer_reported = True
+        self._u_prev = (f_total[0], f_total[1], eta_total)
+        z_c = J = None
+        if obs is not None and self._observer_reported:
+            if self._obs_cache[0] != obs.elapsed:  # the observer moves once per block
+                self._obs_cache = (obs.elapsed, obs.z_c, obs.inertia)
+            _, z_c, J = self._obs_cache
+            # z_C turns with the body: bring the block's estimate to this tick.
+            if z_c is not None and obs.pending_s and omega_hat is not None:
+                z_c = rotate(z_c, omega_hat * obs.pending_s)
+
+        # Stage 10: v_C.
+        v_c = com_velocity(meas.vel, omega_hat, z, z_c) \
+            if z_c is not None and omega_hat is not None else None
+
+        # Stage 11: mass.
+        m = None
+        if v_c is not None:
+            if self.mass is None:
+                self.mass = self._new_mass()
+            self.mass.update(v_c, f_total, dt)
+            if self.mass.elapsed >= cfg.mass_min_s:
+                m = self.mass.mass
+
+        phase = ("complete" if m is not None else "dynamic" if obs is not None
+                 else "centroid" if self.edges_ready_at is not None else "kinematic")
+        self.k, self.t = k, t
+        share = Share(sender=self.i, k=k, t=t, vel=meas.vel, deg=deg, zij=raw, z=z,
+                      consensus=tuple(cons.x), omega=omega_hat, ready=self.ready_hops)
+        estimate = Estimate(
+            agent=self.i, k=k, t=t, omega=omega_hat,
+            z=z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c, f_mean=f_mean,
+            eta=eta_total if centroid_ok else None,
+            d={j: self.edges[j].d for j in self.neighbours}, phase=phase)
+        return share, estimate
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _remember(self, k: int, t: float, vel: Vec2) -> None:
+        self._hist[k] = (t, vel)
+        order = self._hist_order
+        order.append(k)
+        if len(order) > HISTORY_TICKS:
+            old = order.popleft()
+            self._hist.pop(old, None)
+            self._zij_hist.pop(old, None)
+
+    def _receive(self, inbox: Sequence[Share]) -> None:
+        """Stage 1 for every new neighbour message, in tick order."""
+        if len(inbox) > 1:
+            inbox = sorted(inbox, key=_SHARE_ORDER)
+        views, hist = self.views, self._hist
+        for share in inbox:
+            j = share.sender
+            if j not in self._neighbour_set:
+                continue
+            view = views.get(j)
+            if view is not None and share.k <= view.k:
+                self.counters[j]["old"] += 1
+                continue
+            views[j] = share
+            mine = hist.get(share.k)
+            if mine is None:
+                self.counters[j]["unpaired"] += 1
+                continue
+            t_s, v_i = mine
+            vel = share.vel
+            self.edges[j].add_sample(t_s, (v_i[0] - vel[0], v_i[1] - vel[1]))
+
+    def _antisymmetric_edge(self, j: int, view: Share, own_now: Vec2 | None,
+                            t: float) -> Vec2 | None:
+        """Stage 4: ẑ_ij ← (ẑ_ij - ẑ_ji)/2, pairing the neighbour's ẑ_ji with our own ẑ_ij of the
+        same tick, then brought to time t along the edge's own rotation (identical at both ends)."""
+        theirs = view.zij.get(self.i, _MISSING)
+        if theirs is _MISSING:
+            return own_now
+        mine = self._zij_hist.get(view.k, _NO_EDGES).get(j)
+        if mine is None and theirs is None:
+            return None
+        mx, my = mine if mine is not None else ZERO
+        tx, ty = theirs if theirs is not None else ZERO  # type: ignore[misc]
+        anti = (0.5 * (mx - tx), 0.5 * (my - ty))
+        if self.cfg.rotation_compensation and t != view.t:
+            anti = rotate(anti, self.edges[j].turn_rate * (t - view.t))
+        return anti
+
+    def _new_observer(self, omega0: float) -> KalmanCoMObserver | ThesisCoMObserver:
+        cfg = self.cfg
+        if cfg.observer == "kalman":
+            return KalmanCoMObserver(
+                omega0=omega0, j_init=cfg.j_init, meas_std=cfg.obs_meas_std,
+                omega_q=cfg.obs_omega_q, param_memory_s=cfg.obs_param_memory_s,
+                friction=cfg.rot_friction, period_s=cfg.obs_period_s)
+        return ThesisCoMObserver(omega0=omega0, j_init=cfg.j_init, ke=cfg.observer_ke,
+                                 k=cfg.observer_k)
+
+    def _new_mass(self) -> FilteredMassRegression | DifferencedMassRegression:
+        cfg = self.cfg
+        if cfg.mass_method == "filtered":
+            return FilteredMassRegression(tau_s=cfg.mass_filter_tau_s, friction=cfg.mass_friction,
+                                          memory_s=cfg.mass_memory_s, period_s=cfg.mass_period_s)
+        return DifferencedMassRegression(n_agents=self.n)

@@ -1,0 +1,190 @@
+"""Every gain and threshold of the estimator, with what it trades, and the two presets.
+
+`default` is tuned for accuracy (see README, "What buys the accuracy"); `thesis` reproduces the
+choices of the thesis (differenced mass regression, RLS on direction increments, complementary-filter
+sign tracking, fixed observer gains, no rotation compensation) — except its z_C recovery error, which
+stays fixed (ALGORITHM.md, stage 9).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Estimator parameters. Units: s, m, rad, kg unless stated.
+
+    General
+      ts                 sampling time (2 ms = 500 Hz). Only used when a tick's time is missing.
+      zdot_min           Th1 (thesis §4, stage 2): below this ‖ż_ij‖ (m/s) the edge direction is
+                         undefined and is frozen. Higher rejects more noise but loses slow rotations.
+      d_max              |d_ij| saturation (thesis: 30 m).
+
+    Stage 3: edge length d_ij (`edge_method`)
+      "arc"     (default) the edge direction's unwrapped angle φ against the arc length
+                s = ∫‖ż‖dt is a straight line of slope ω/‖ż‖ = -1/d_ij; fitted by least squares per
+                constant-sign segment. Both axes are integrals, so the noise is not differentiated.
+      "thesis"  RLS on y(t) - y(t-1) = (Ts/d) ż(t-1) per component (thesis eqs. 4.3-4.4).
+      d_min_samples      samples before an edge estimate is used at all.
+      d_se_tol           "arc": an edge is ready when the standard error of |d| falls below this.
+                         Smaller waits longer for a better length.
+      d_steady_tol,      "thesis": the edge is ready when |d(t) - d(t-1)| < d_steady_tol for
+      d_steady_samples   d_steady_samples consecutive samples (thesis: 0.002 m, 10 000 samples).
+      segment_gap_s      "arc": a gap in the samples longer than this starts a new fit segment.
+      direction_tau_s    "arc": time constant of the edge-direction smoother (a complementary filter
+                         that predicts the turn from ‖ż‖/d and corrects with the measured direction).
+                         Longer: less noise in ẑ_ij, slower recovery from a wrong d.
+
+    Stage 3b: sign of d_ij (`sign_method`)
+      "rate"    (default) sign(ω) is the sense in which the edge direction turns: the fit slope's sign
+                within a segment; a flip is declared when the low-passed turn rate (time constant
+                sign_tau_s) exceeds sign_rate_min (rad/s) with the opposite sign.
+      "complementary"  the thesis's two complementary filters ŷ' = ±ż/|d| + kp (y - ŷ) (eq. 4.6);
+                the sign whose filter tracks y better (errors low-passed with sign_tau_s) wins.
+      complementary_kp   kp of eq. 4.6 (1/s).
+
+    Stage 5: centroid
+      rotation_compensation  rotate neighbours' centroid states and edge vectors to the current tick
+                         with the rigid-body rotation ω̂·Δt. Without it the estimate lags the rotating
+                         geometry by a few ticks (mm at 1 rad/s, much more on sparse graphs).
+      centroid_leak      per-tick shrink of the centroid state, bounding the drift of Σ ẑ_i that
+                         rotation by slightly different ω̂_i introduces; biases ẑ_i by about
+                         leak/(1 - λ₂(W)) relative. 0 disables.
+      centroid_settle_s  time after the agent's edges are ready before ẑ_i is used downstream.
+
+    Stage 6: angular rate
+      omega_filter_hz    natural frequency of the α-β tracking filter on the averaged per-edge ω
+                         (0: no filter, as the thesis). Lower: less noise, more lag when ω̈ ≠ 0.
+      omega_damping      its damping ratio.
+
+    Stage 9: observer of z_C and J (`observer`)
+      "kalman"  (default) the thesis's observer structure (eq. 5.10) on the linear time-varying model
+                in ξ = (z_C/J, ω, 1/J), with its correction gains computed each tick by a Kalman filter
+                instead of fixed: fast where the excitation is rich, quiet under noise, and the same
+                for any load size.
+      "thesis"  eq. 5.10 with fixed gains k_e (observer_ke) and k (observer_k), backward Euler.
+      obs_meas_std       "kalman": assumed noise of the per-edge ω measurement (rad/s). Larger: slower,
+                         smoother.
+      obs_omega_q        "kalman": process noise on ω̇ ((rad/s²)²/Hz), covers input errors.
+      obs_param_memory_s "kalman": parameters (z_C/J, 1/J) are allowed to drift on this time scale
+                         (random-walk process noise); 0 = constant (fastest noise averaging).
+      obs_period_s       "kalman": block length of the filter (inputs and ω measurements averaged
+                         over it); the estimates move on a scale of seconds.
+      j_init             initial guess of J (kg·m²), only sets where ξ̂4 starts.
+      observer_min_s     observer run time before z_C and J are reported.
+      observer_report_std  "kalman": and not before the filter's relative std of Ĵ is below this
+                         (stage 10 and 11 start then, so they do not learn from a wrong ẑ_C).
+      rot_friction       add an unknown viscous rotational friction b/J to the model (ω̇ -= (b/J) ω).
+
+    Stage 11: mass (`mass_method`)
+      "filtered"  (default) m (v_C(k+1) - v_C(k)) = Ts f̃(k) passed through the same low-pass filter
+                  (time constant mass_filter_tau_s) on both sides, then least squares for 1/m with
+                  the noise on the velocity side only: nothing is differentiated.
+      "differenced"  the thesis's v_C(t) = θ1 v_C(t-1) + θ2 f_mean(t-1), RLS (eqs. 5.16-5.17).
+      mass_friction  "none" | "viscous" | "coulomb": extra unknowns β_v/m and K/m of
+                     m v̇_C = f̃ + β_v v_C - K sign(v_C) (ALGORITHM.md, friction).
+      mass_memory_s  exponential forgetting of the mass regression (0 = none).
+      mass_period_s  block length of the regression (sums over a block are exact).
+      mass_min_s     regression time before m is reported.
+
+    Stages 7-8: consensus (`consensus`)
+      "first-order"  Zhu & Martínez's dynamic average consensus (thesis §5).
+      consensus_order  stages in cascade (1 = the thesis). Each stage divides the tracking error of
+                     a changing average by roughly (1 - λ₂(W))/(ω Ts) at the price of one more value
+                     per message; 2 brings f̃ and η̃ from ~1 % to ~0.01 % on line4.
+    """
+
+    ts: float = 0.002
+    zdot_min: float = math.sqrt(0.002)
+    d_max: float = 30.0
+
+    edge_method: str = "arc"
+    d_min_samples: int = 250
+    d_se_tol: float = 0.5e-3
+    d_steady_tol: float = 0.002
+    d_steady_samples: int = 10_000
+    segment_gap_s: float = 0.25
+    direction_tau_s: float = 0.2
+
+    sign_method: str = "rate"
+    sign_tau_s: float = 0.2
+    sign_rate_min: float = 0.05
+    complementary_kp: float = 5.0
+
+    rotation_compensation: bool = True
+    centroid_leak: float = 0.0
+    centroid_settle_s: float = 1.0
+
+    omega_filter_hz: float = 5.0
+    omega_damping: float = 0.8
+
+    observer: str = "kalman"
+    observer_ke: float = 1.0
+    observer_k: float = 15.0
+    obs_meas_std: float = 0.01
+    obs_omega_q: float = 1e-5
+    obs_param_memory_s: float = 0.0
+    obs_period_s: float = 0.02
+    j_init: float = 1.0
+    observer_min_s: float = 3.0
+    observer_report_std: float = 0.02
+    rot_friction: bool = False
+
+    mass_method: str = "filtered"
+    mass_filter_tau_s: float = 1.0
+    mass_friction: str = "none"
+    mass_memory_s: float = 0.0
+    mass_period_s: float = 0.02
+    mass_min_s: float = 3.0
+
+    consensus: str = "first-order"
+    consensus_order: int = 2
+
+    def __post_init__(self) -> None:
+        choices = {
+            "edge_method": ("arc", "thesis"),
+            "sign_method": ("rate", "complementary"),
+            "observer": ("kalman", "thesis"),
+            "mass_method": ("filtered", "differenced"),
+            "mass_friction": ("none", "viscous", "coulomb"),
+            "consensus": ("first-order",),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"estimator {name} must be one of {allowed}, "
+                                 f"got {getattr(self, name)!r}")
+        if not 1 <= self.consensus_order <= 6:
+            raise ValueError("estimator consensus_order must be between 1 and 6")
+        if self.ts <= 0:
+            raise ValueError("estimator ts must be positive")
+
+    def with_rate(self, rate_hz: float) -> EstimatorConfig:
+        return replace(self, ts=1.0 / rate_hz)
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+DEFAULT = EstimatorConfig()
+
+THESIS = EstimatorConfig(
+    edge_method="thesis",
+    sign_method="complementary",
+    rotation_compensation=False,
+    omega_filter_hz=0.0,
+    observer="thesis",
+    mass_method="differenced",
+    mass_friction="viscous",
+    consensus_order=1,
+)
+
+PRESETS: dict[str, EstimatorConfig] = {"default": DEFAULT, "thesis": THESIS}
+
+
+def preset(name: str) -> EstimatorConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown estimator preset {name!r}: use one of {sorted(PRESETS)}") from None

@@ -1,0 +1,77 @@
+"""What goes into and comes out of one agent's estimator step.
+
+These are the transport-free counterparts of the `meas`, `share` and `estimate` messages of
+DESIGN.md; the agent process and the replay engine convert them to and from the wire.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from agents.estimator.planar import Vec2
+
+
+@dataclass(slots=True)
+class Measurement:
+    """Agent i's own data at tick k: force `f` (N) it applies and the velocity `vel` (m/s) of its
+    contact point, both world frame; `tau` (N·m) a torque it applies (0 for ROSPO's turrets)."""
+
+    k: int
+    t: float
+    f: Vec2
+    vel: Vec2
+    tau: float = 0.0
+
+
+@dataclass(slots=True)
+class Share:
+    """What agent `sender` tells its neighbours after its step at tick k.
+
+    vel:   its contact velocity at tick k (stage 1 pairs it with the receiver's own of the same tick)
+    deg:   its current degree (Metropolis weights, stages 5, 7, 8)
+    zij:   its raw edge estimates ẑ_(sender, j) at tick k, for stage 4's antisymmetrisation
+    z:     its centroid estimate ẑ_i (stage 5)
+    consensus: its dynamic-consensus states (f_x, f_y, η) per cascade stage (stages 7-8); on the
+           wire stage 1 travels as `xf`, `xeta` and stage s ≥ 2 as `aux["x<s>"]`
+    omega: its filtered angular-rate estimate (informative; None until known)
+    ready: readiness hop count h_i = 0 until the sender's edges are ready, then
+           1 + min_j h_j (capped at n): h_i ≥ r means every agent within r-1 hops is ready, so
+           h_i = n says the whole graph has learnt its geometry and downstream stages can start
+    aux:   states of robust consensus variants (name -> floats)
+    """
+
+    sender: int
+    k: int
+    t: float
+    vel: Vec2
+    deg: int
+    zij: dict[int, Vec2 | None] = field(default_factory=dict)
+    z: Vec2 | None = None
+    consensus: tuple[tuple[float, ...], ...] = ()
+    omega: float | None = None
+    ready: int = 0
+    aux: dict[str, tuple[float, ...]] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class Estimate:
+    """Agent i's estimates after its step at tick k; a quantity not yet estimated is None.
+
+    omega rad/s; z = ẑ_i = p_i - p_G (m); z_c = ẑ_C = p_G - p_C (m); J kg·m²; m kg; v_c m/s;
+    f_mean N; eta N·m (η̃ = n · mean η_i); d: signed edge lengths d_ij (m) per neighbour;
+    phase: "kinematic" → "centroid" → "dynamic" → "complete".
+    """
+
+    agent: int
+    k: int
+    t: float
+    omega: float | None
+    z: Vec2 | None
+    z_c: Vec2 | None
+    J: float | None
+    m: float | None
+    v_c: Vec2 | None
+    f_mean: Vec2 | None
+    eta: float | None
+    d: dict[int, float | None]
+    phase: str

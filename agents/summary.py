@@ -1,0 +1,58 @@
+"""The run summary of DESIGN.md (`--summary FILE`): configuration, final estimates, errors against
+truth at the last tick, per-agent health, link statistics and why the run stopped."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from agents.estimator.messages import Estimate
+
+SUMMARY_VERSION = 1
+
+
+def estimate_dict(e: Estimate) -> dict[str, Any]:
+    def vec(v: tuple[float, float] | None) -> list[float] | None:
+        return None if v is None else [v[0], v[1]]
+
+    return {"omega": e.omega, "z": vec(e.z), "z_c": vec(e.z_c), "J": e.J, "m": e.m,
+            "v_c": vec(e.v_c), "f_mean": vec(e.f_mean), "eta": e.eta, "phase": e.phase,
+            "d": {str(j): d for j, d in e.d.items()}}
+
+
+def clean(x: Any) -> Any:
+    """JSON-safe: inf and NaN become null, recursively."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [clean(v) for v in x]
+    return x
+
+
+def agent_entry(e: Estimate, error: Mapping[str, float | None] | None, **health: Any) -> dict:
+    entry: dict[str, Any] = {"estimate": estimate_dict(e), "error": dict(error) if error else None}
+    entry.update({"late_ticks": 0, "latency_ms": None, "cpu_s": None, "restarts": 0,
+                  "rejected": 0})
+    entry.update(health)
+    return entry
+
+
+def write_summary(path: Path, summary: Mapping[str, Any]) -> None:
+    """Write atomically (temp file + rename), so a reader never sees half a summary."""
+    data = json.dumps(clean(dict(summary, summary_version=SUMMARY_VERSION)), indent=1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(data + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
