@@ -201,10 +201,7 @@ class LineFitDifferentiator:
         """
         if self._samples and not t > self._samples[-1][0]:
             self.reset()
-        if self._samples:
-            yaw = self._samples[-1][3] + wrap_angle(pose.yaw - self._last_raw_yaw)
-        else:
-            yaw = pose.yaw
+        yaw = self._samples[-1][3] + wrap_angle(pose.yaw - self._last_raw_yaw) if self._samples else pose.yaw
         self._last_raw_yaw = pose.yaw
         self._samples.append((t, pose.x, pose.y, yaw))
         n = len(self._samples)

@@ -1,0 +1,278 @@
+"""The hardware process (hardware/process.py) as a real child process on a real Zenoh router.
+
+The test plays the agents (liveliness tokens, commands) and the supervisor (ctl/stop) and
+listens to everything the process publishes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib.util
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from hardware.process import EXIT_BAD_OPTIONS, HardwareOptions, main
+from transport import codec, keys
+from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
+from transport.session import (
+    free_tcp_port,
+    open_session,
+    peer_config,
+    router_config,
+    tcp_endpoint,
+    wait_for_router,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 20.0  # only reached when something is broken
+RATE_HZ = 200.0
+STATUS_EVERY = 20  # ticks between status messages at 200 Hz (10 Hz)
+
+
+@pytest.fixture(scope="module")
+def router_endpoint() -> Iterator[str]:
+    endpoint = tcp_endpoint(free_tcp_port())
+    with open_session(router_config([endpoint])):
+        yield endpoint
+
+
+@pytest.fixture
+def peer(router_endpoint: str) -> Iterator[zenoh.Session]:
+    with open_session(peer_config([router_endpoint])) as session:
+        assert wait_for_router(session, TIMEOUT_S)
+        yield session
+
+
+@pytest.fixture
+def ns() -> str:
+    return f"test-hw-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture
+def children() -> Iterator[list[subprocess.Popen]]:
+    started: list[subprocess.Popen] = []
+    yield started
+    for child in started:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+
+
+class Collector:
+    """Everything published under the namespace, decoded, by (kind, agent id)."""
+
+    def __init__(self, session: zenoh.Session, ns: str) -> None:
+        self.ns = ns
+        self.msgs: dict[tuple[str, int | None], list[dict[str, Any]]] = defaultdict(list)
+        self.rejects = codec.RejectCounter("test input")  # e.g. the garbage the test sends
+        self.sub = subscribe_to_queue(session, keys.all_keys_wildcard(ns), asyncio.get_running_loop(),
+                                      self._on)
+
+    def _on(self, item: Received) -> None:
+        kind, agent = keys.parse_key(self.ns, item.key)
+        msg = codec.decode_or_count(kind, item.payload, self.rejects)
+        if msg is not None:
+            self.msgs[(kind, agent)].append(msg)
+
+    def __getitem__(self, key: tuple[str, int | None]) -> list[dict[str, Any]]:
+        return self.msgs[key]
+
+
+def start(children: list[subprocess.Popen], router_endpoint: str, ns: str,
+          **options: Any) -> subprocess.Popen:
+    opts = {"namespace": ns, "connect": (router_endpoint,), "rate_hz": RATE_HZ,
+            "agents": (1, 2, 3), "wait_timeout_s": TIMEOUT_S, **options}
+    code = ("import sys\nfrom hardware.process import HardwareOptions, main\n"
+            f"sys.exit(main(HardwareOptions(**{opts!r})))\n")
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+    children.append(child)
+    return child
+
+
+async def wait_until(predicate: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + TIMEOUT_S
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+async def wait_exit(child: subprocess.Popen) -> tuple[int, str]:
+    await wait_until(lambda: child.poll() is not None, "the hardware process to exit")
+    await asyncio.sleep(0.1)  # the last samples are on their way through the router
+    return child.returncode, child.stderr.read()
+
+
+def assert_every_tick(seen: Collector, agents: tuple[int, ...]) -> int:
+    """Every agent's meas and the truth carry k = 0, 1, 2, ... without gaps; the tick count."""
+    ks = [m["k"] for m in seen["meas", agents[0]]]
+    assert ks == list(range(len(ks))) and ks
+    for a in agents:
+        meas = seen["meas", a]
+        assert [m["k"] for m in meas] == ks
+        assert all(m["t"] == pytest.approx(m["k"] / RATE_HZ) for m in meas)
+        assert all(abs(m["wall"] - time.time()) < 600 for m in meas)
+    assert [m["k"] for m in seen["truth", None]] == ks
+    return len(ks)
+
+
+def assert_status_rate(seen: Collector, ticks: int) -> dict[str, Any]:
+    """Running statuses every STATUS_EVERY ticks; the final one says stopped and is returned."""
+    statuses = seen["status", None]
+    running = [s for s in statuses if s["state"] == "running"]
+    assert [s["k"] for s in running] == list(range(0, ticks, STATUS_EVERY))
+    assert all(s["rig"] == "sim" and s["armed"] is True and len(s["rotor_hz"]) == 3 for s in running)
+    final = statuses[-1]
+    assert final["state"] == "stopped"
+    assert final["ticks"] == ticks
+    assert 0 <= final["late_ticks"] <= ticks
+    return final
+
+
+# --- live runs --------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+async def test_waits_for_agents_then_ticks_until_a_stop_message(router_endpoint, peer, ns, children):
+    seen = Collector(peer, ns)
+    loop = asyncio.get_running_loop()
+    alive: set[str] = set()
+    watcher = watch_alive(peer, keys.alive_wildcard(ns), loop,
+                          lambda key, up: alive.add(key) if up else alive.discard(key))
+    child = start(children, router_endpoint, ns, wait_for_agents=True)
+    await wait_until(lambda: keys.alive_rig_key(ns) in alive, "the rig's liveliness token")
+    await asyncio.sleep(0.3)
+    assert not seen["meas", 1], "ticking before the agents are alive"
+    tokens = [declare_alive(peer, keys.alive_agent_key(ns, a)) for a in (1, 2)]
+    await asyncio.sleep(0.3)
+    assert not seen["meas", 1], "ticking before every agent is alive"
+    tokens.append(declare_alive(peer, keys.alive_agent_key(ns, 3)))
+    await wait_until(lambda: len(seen["meas", 3]) >= 60, "measurements")
+    with Publisher(peer, keys.stop_key(ns), "stop") as stop:
+        stop.put({"reason": "test says stop"})
+        code, stderr = await wait_exit(child)
+    assert code == 0, stderr
+    ticks = assert_every_tick(seen, (1, 2, 3))
+    final = assert_status_rate(seen, ticks)
+    assert final["reason"] == "test says stop"
+    assert len(seen["stop", None]) == 1  # ours only: no duration stop
+    truth = seen["truth", None][-1]
+    assert len(truth["contacts"]) == 3 and truth["m"] == pytest.approx(5.35)
+    await wait_until(lambda: keys.alive_rig_key(ns) not in alive, "the rig's token to go")
+    watcher.close()
+    del tokens
+
+
+@pytest.mark.slow
+async def test_sigterm_stops_with_a_final_status(router_endpoint, peer, ns, children):
+    seen = Collector(peer, ns)
+    child = start(children, router_endpoint, ns, wait_for_agents=False, sim_profile="rospo")
+    await wait_until(lambda: len(seen["meas", 1]) >= 40, "measurements")
+    child.send_signal(signal.SIGTERM)
+    code, stderr = await wait_exit(child)
+    assert code == 0, stderr
+    assert "Traceback" not in stderr
+    ticks = assert_every_tick(seen, (1, 2, 3))
+    final = assert_status_rate(seen, ticks)
+    assert final["reason"] == "SIGTERM"
+    assert final["profile"] == "rospo"
+    assert not seen["stop", None]
+
+
+@pytest.mark.slow
+async def test_duration_reached_stops_the_agents_too(router_endpoint, peer, ns, children):
+    seen = Collector(peer, ns)
+    child = start(children, router_endpoint, ns, wait_for_agents=False, duration_s=0.5)
+    code, stderr = await wait_exit(child)
+    assert code == 0, stderr
+    ticks = assert_every_tick(seen, (1, 2, 3))
+    assert ticks == 100
+    final = assert_status_rate(seen, ticks)
+    assert final["reason"] == "duration reached"
+    (stop,) = seen["stop", None]
+    assert stop["reason"] == "duration reached"
+    assert stop["t"] == pytest.approx(0.5)
+
+
+@pytest.mark.slow
+async def test_closed_loop_commands_set_the_forces(router_endpoint, peer, ns, children):
+    seen = Collector(peer, ns)
+    child = start(children, router_endpoint, ns, wait_for_agents=False, control=True)
+    await wait_until(lambda: len(seen["meas", 1]) >= 10, "measurements")
+    command = Publisher(peer, keys.command_key(ns, 1), "command")
+    garbage = peer.declare_publisher(keys.command_key(ns, 2))
+    garbage.put(b"\xc1 not msgpack")
+
+    def commanded() -> bool:
+        command.put({"k": 0, "t": 0.0, "f": [1.5, -0.5]})
+        return any(m["f"] == [1.5, -0.5] for m in seen["meas", 1])
+
+    await wait_until(commanded, "the commanded force in agent 1's measurements")
+    await wait_until(lambda: len(seen["status", None]) >= 2, "a status after the command")
+    with Publisher(peer, keys.stop_key(ns), "stop") as stop:
+        stop.put({"reason": "done"})
+        code, stderr = await wait_exit(child)
+    assert code == 0, stderr
+    ticks = assert_every_tick(seen, (1, 2, 3))
+    final = assert_status_rate(seen, ticks)
+    first = next(i for i, m in enumerate(seen["meas", 1]) if m["f"] == [1.5, -0.5])
+    assert all(m["f"] == [0.0, 0.0] for m in seen["meas", 1][:first])
+    assert all(m["f"] == [1.5, -0.5] for m in seen["meas", 1][first:])
+    # Agents 2 and 3 sent nothing usable: no force. The garbage was counted, not fatal.
+    assert all(m["f"] == [0.0, 0.0] for m in seen["meas", 2] + seen["meas", 3])
+    assert final["rejected"] == {"command: bad msgpack": 1}
+    command.close()
+    garbage.undeclare()
+
+
+async def test_missing_agents_end_with_one_error_line_and_status_3(router_endpoint, ns, children):
+    child = start(children, router_endpoint, ns, wait_for_agents=True, wait_timeout_s=0.5)
+    code, stderr = await wait_exit(child)
+    assert code == 3
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert "agents 1, 2, 3 not alive" in lines[0]
+
+
+# --- user errors, in-process ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("options, words", [
+    ({"rate_hz": -5.0}, "--rate"),
+    ({"rig": "lego"}, "--rig"),
+    ({"agents": ()}, "no agents"),
+    ({"agents": (1, 1)}, "distinct"),
+    ({"duration_s": 0.0}, "--duration"),
+    ({"namespace": "a/*"}, "--namespace"),
+    ({"sim_profile": "perfect"}, "unknown simulation profile"),
+    ({"rig": "rospo"}, "--rig-config"),
+    ({"connect": ("nonsense",)}, "endpoint"),
+    ({"zenoh_config": Path("/nonexistent/zenoh.json5")}, "does not exist"),
+])
+def test_bad_options_give_one_line_and_status_2(options, words, capsys):
+    assert main(HardwareOptions(**options)) == EXIT_BAD_OPTIONS
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+
+
+def test_real_rig_configuration_errors_are_one_line(tmp_path, capsys):
+    config = tmp_path / "rig.toml"
+    config.write_text("[esc\nport = \n")
+    assert main(HardwareOptions(rig="rospo", rig_config=config)) == EXIT_BAD_OPTIONS
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    if importlib.util.find_spec("hardware.rospo.rig") is None:
+        assert "hardware.rospo.rig" in err[0]
+    else:
+        assert str(config) in err[0]
