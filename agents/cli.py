@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,8 +32,10 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from agents.replay import ReplayError
     from topologies import TopologyError
     from transport.fault_spec import FaultSpecError
+    from transport.session import TransportError
 
-    return (DataError, ReplayError, TopologyError, FaultSpecError, ValueError, OSError)
+    return (DataError, ReplayError, TopologyError, FaultSpecError, TransportError, ValueError,
+            OSError)
 
 
 # -- topo ------------------------------------------------------------------------------------------
@@ -179,15 +182,19 @@ def replay(
     elif input is None:
         raise ReplayError("give a measurement CSV or MCAP file, or --generate")
     elif input.suffix == ".mcap":
-        from agents.recording_input import read_recorded_ticks
+        from agents.recording_input import read_recorded_run
 
-        ticks, total = read_recorded_ticks(input, topo.agents), None
+        recorded, recorded_truth = read_recorded_run(input, topo.agents)
+        ticks, total = iter(recorded), len(recorded)
+        truths = recorded_truth if truth is None else None
         source = str(input)
     else:
         ticks, total = iter(BackgroundTicks(input, topo.agents)), _count_ticks(input, topo.n)
         source = str(input)
     if truth is not None:
         truths = read_truth(truth, topo.agents)
+    elif truths is not None:
+        truths = list(truths)
 
     writer = BackgroundEstimateWriter(out) if out is not None else None
     started = time.perf_counter()
@@ -228,9 +235,224 @@ def _count_ticks(path: Path, n_agents: int) -> int | None:
     return max(rows // n_agents, 0)
 
 
+# -- the live system -------------------------------------------------------------------------------
+NamespaceOpt = Annotated[str, typer.Option("--namespace", help="Zenoh key prefix; keeps "
+                                           "concurrent runs apart.")]
+ZenohConfigOpt = Annotated[Path | None, typer.Option(
+    "--zenoh-config", help="Zenoh JSON5 configuration (multi-host; see deploy/zenoh/).")]
+ConnectOpt = Annotated[list[str] | None, typer.Option(
+    "--connect", help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.2:7447 (repeatable).")]
+
+
+def _fault_args(faults: Path | None, **flags: object) -> list[str]:
+    """The fault options as given, to pass on to every agent process."""
+    out: list[str] = []
+    if faults is not None:
+        out += ["--faults", str(faults)]
+    for name, value in flags.items():
+        if value is None or value is False:
+            continue
+        out += [f"--{name}"] if value is True else [f"--{name}", str(value)]
+    return out
+
+
+@app.command()
+def up(
+    topology: opt.TopologyOpt = "line4",
+    rig: Annotated[str, typer.Option("--rig", help="'sim' (embedded simulated rig) or 'rospo' "
+                                     "(the real platform, see --rig-config).")] = "sim",
+    sim: Annotated[str, typer.Option("--sim", help="Simulated rig profile: 'ideal' (no "
+                                     "friction or noise) or 'rospo' (thesis-like).")] = "ideal",
+    rig_config: Annotated[Path | None, typer.Option(
+        "--rig-config", help="Rig TOML for --rig rospo (deploy/rig/rospo.toml, emulated.toml).")]
+    = None,
+    arm: Annotated[bool, typer.Option("--arm", help="Allow the real rig's motors to spin.")]
+    = False,
+    duration: Annotated[str, typer.Option("--duration", help="Run time (rig time), e.g. 30s; "
+                                          "0 = until Ctrl-C.")] = "30s",
+    rate: opt.RateOpt = 500.0,
+    seed: opt.SeedOpt = 1,
+    restart: Annotated[str, typer.Option("--restart", help="Agent restart policy: never or "
+                                         "on-failure (at most 3 restarts per agent).")]
+    = "on-failure",
+    estimator: opt.EstimatorOpt = "default",
+    faults: opt.FaultsFileOpt = None,
+    delay: opt.DelayOpt = None,
+    jitter: opt.JitterOpt = None,
+    distribution: opt.DistributionOpt = None,
+    drop: opt.DropOpt = None,
+    burst: opt.BurstOpt = None,
+    duplicate: opt.DuplicateOpt = None,
+    reorder: opt.ReorderOpt = False,
+    record: Annotated[Path | None, typer.Option("--record", help="Record every key to this "
+                                                "MCAP file (Foxglove opens it).")] = None,
+    summary: Annotated[Path | None, typer.Option("--summary", help="Run summary JSON to "
+                                                 "write.")] = None,
+    control: Annotated[bool, typer.Option("--control", help="Closed loop: the rig applies the "
+                                          "agents' force commands.")] = False,
+    namespace: NamespaceOpt = "rospo",
+    zenoh_config: ZenohConfigOpt = None,
+    connect: ConnectOpt = None,
+    listen: Annotated[str, typer.Option("--listen", help="The router's endpoint.")]
+    = "tcp/127.0.0.1:7447",
+    logs: Annotated[Path | None, typer.Option("--logs", help="Directory for each process's "
+                                              "log.")] = None,
+) -> None:
+    """Run the live system: a Zenoh router, the hardware process (simulated rig by default) and
+    one process per agent, with a live table; stop cleanly at --duration or on Ctrl-C."""
+    from agents.supervisor import UpOptions, run_up
+    from transport.keys import validate_namespace
+
+    topo = opt.topology(topology)
+    opt.estimator_config(estimator, rate)
+    if restart not in ("never", "on-failure"):
+        raise ValueError(f"--restart must be 'never' or 'on-failure', got {restart!r}")
+    if rig not in ("sim", "rospo"):
+        raise ValueError(f"--rig must be 'sim' or 'rospo', got {rig!r}")
+    if sim not in ("ideal", "rospo"):
+        raise ValueError(f"--sim must be 'ideal' or 'rospo', got {sim!r}")
+    if rig == "rospo" and rig_config is None:
+        raise ValueError("--rig rospo needs --rig-config (e.g. deploy/rig/emulated.toml)")
+    validate_namespace(namespace)
+    flags = {"delay": delay, "jitter": jitter, "distribution": distribution, "drop": drop,
+             "burst": burst, "duplicate": duplicate}
+    plan = opt.fault_plan(topo, seed, faults, reorder=reorder, **flags)  # type: ignore[arg-type]
+    seconds = None if duration.strip() in ("0", "0s") else opt.duration(duration)
+    code = run_up(UpOptions(
+        topology_spec=topology, topology=topo, plan=plan,
+        fault_args=_fault_args(faults, reorder=reorder, **flags), rig=rig, sim_profile=sim,
+        rig_config=rig_config, arm=arm, duration_s=seconds, rate_hz=rate, seed=seed,
+        restart=restart, estimator=estimator, record=record, summary=summary, control=control,
+        namespace=namespace, zenoh_config=zenoh_config, connect=tuple(connect or ()),
+        listen=listen, logs=logs))
+    raise typer.Exit(code)
+
+
+@app.command()
+def agent(
+    i: Annotated[int, typer.Argument(help="This agent's id in the topology.")],
+    topology: opt.TopologyOpt = "line4",
+    estimator: opt.EstimatorOpt = "default",
+    rate: opt.RateOpt = 500.0,
+    seed: opt.SeedOpt = 1,
+    faults: opt.FaultsFileOpt = None,
+    delay: opt.DelayOpt = None,
+    jitter: opt.JitterOpt = None,
+    distribution: opt.DistributionOpt = None,
+    drop: opt.DropOpt = None,
+    burst: opt.BurstOpt = None,
+    duplicate: opt.DuplicateOpt = None,
+    reorder: opt.ReorderOpt = False,
+    namespace: NamespaceOpt = "rospo",
+    zenoh_config: ZenohConfigOpt = None,
+    connect: ConnectOpt = None,
+    silence: Annotated[str, typer.Option("--silence", help="Drop a neighbour's edge after this "
+                                         "long without its messages.")] = "80ms",
+) -> None:
+    """One agent process (what `agents up` starts; run it by hand for multi-host set-ups)."""
+    from agents.agent_process import AgentOptions
+    from agents.agent_process import main as agent_main
+
+    topo = opt.topology(topology)
+    if i not in topo.agents:
+        raise ValueError(f"agent {i} is not in topology {topo.name} (agents {list(topo.agents)})")
+    opt.estimator_config(estimator, rate)
+    plan = opt.fault_plan(topo, seed, faults, delay=delay, jitter=jitter,
+                          distribution=distribution, drop=drop, burst=burst,
+                          duplicate=duplicate, reorder=reorder)
+    code = agent_main(AgentOptions(
+        agent=i, topology=topo, estimator=estimator, rate_hz=rate, namespace=namespace,
+        connect=tuple(connect or ()), zenoh_config=zenoh_config, plan=plan,
+        silence_s=opt.duration(silence, "--silence")))
+    raise typer.Exit(code)
+
+
+@app.command()
+def hardware(
+    rig: Annotated[str, typer.Option("--rig", help="'sim' or 'rospo'.")] = "sim",
+    sim: Annotated[str, typer.Option("--sim", help="Simulated rig profile: ideal or rospo.")]
+    = "ideal",
+    rig_config: Annotated[Path | None, typer.Option("--rig-config", help="Rig TOML for "
+                                                    "--rig rospo.")] = None,
+    arm: Annotated[bool, typer.Option("--arm", help="Allow the motors to spin.")] = False,
+    topology: opt.TopologyOpt = "line4",
+    rate: opt.RateOpt = 500.0,
+    seed: opt.SeedOpt = 1,
+    duration: Annotated[str | None, typer.Option("--duration", help="Stop after this rig "
+                                                 "time.")] = None,
+    control: Annotated[bool, typer.Option("--control", help="Apply the agents' force "
+                                          "commands.")] = False,
+    namespace: NamespaceOpt = "rospo",
+    zenoh_config: ZenohConfigOpt = None,
+    connect: ConnectOpt = None,
+    no_wait: Annotated[bool, typer.Option("--no-wait", help="Start ticking without waiting "
+                                          "for the agents.")] = False,
+) -> None:
+    """The hardware process alone: drives the rig and publishes measurements, truth, status."""
+    from hardware.process import HardwareOptions
+    from hardware.process import main as hardware_main
+
+    topo = opt.topology(topology)
+    code = hardware_main(HardwareOptions(
+        rig=rig, sim_profile=sim, rig_config=rig_config, arm=arm, agents=topo.agents,
+        rate_hz=rate, seed=seed,
+        duration_s=opt.duration(duration) if duration is not None else None,
+        namespace=namespace, connect=tuple(connect or ()), zenoh_config=zenoh_config,
+        control=control, wait_for_agents=not no_wait, wait_timeout_s=60.0))
+    raise typer.Exit(code)
+
+
+faults_app = typer.Typer(help="Change the network faults of a running experiment.",
+                         no_args_is_help=True)
+app.add_typer(faults_app, name="faults")
+
+
+@faults_app.command("set")
+def faults_set(
+    link: Annotated[str | None, typer.Option("--link", help="'1-2' (both directions) or '1->2'; "
+                                             "default: every link.")] = None,
+    reset: Annotated[bool, typer.Option("--reset", help="Back to ideal (or to the default, "
+                                        "for one link).")] = False,
+    delay: opt.DelayOpt = None,
+    jitter: opt.JitterOpt = None,
+    distribution: opt.DistributionOpt = None,
+    drop: opt.DropOpt = None,
+    burst: opt.BurstOpt = None,
+    duplicate: opt.DuplicateOpt = None,
+    reorder: Annotated[bool | None, typer.Option("--reorder/--no-reorder", help="Let messages "
+                                                 "overtake.")] = None,
+    topology: opt.TopologyOpt = "line4",
+    namespace: NamespaceOpt = "rospo",
+    zenoh_config: ZenohConfigOpt = None,
+    connect: ConnectOpt = None,
+) -> None:
+    """Publish a fault change on NS/ctl/faults: every agent applies it at once (and it is
+    recorded)."""
+    from transport.bridge import Publisher
+    from transport.fault_spec import fault_change_from_cli
+    from transport.keys import faults_key
+    from transport.session import open_session, peer_config
+
+    topo = opt.topology(topology)
+    spec = fault_change_from_cli(link=link, reset=reset, delay=delay, jitter=jitter,
+                                 distribution=distribution, drop=drop, burst=burst,
+                                 duplicate=duplicate, reorder=reorder, agents=topo.agents,
+                                 edges=topo.edges)
+    with open_session(peer_config(connect=connect or None, config_file=zenoh_config)) as s:
+        pub = Publisher(s, faults_key(namespace), "faults")
+        time.sleep(0.3)  # let the subscribers' routes settle before the one-shot message
+        pub.put({"v": 1, "spec": spec})
+        time.sleep(0.2)
+        pub.close()
+    err_console.print(f"fault change published on {faults_key(namespace)}: {spec}")
+
+
 # -- entry point -----------------------------------------------------------------------------------
 def main() -> None:
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    # Child processes of `agents up --logs DIR` log at INFO with timestamps (ROSPO_LOG=INFO).
+    logging.basicConfig(level=os.environ.get("ROSPO_LOG", "WARNING").upper(),
+                        format="%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
     try:
         app()
     except KeyboardInterrupt:

@@ -89,4 +89,8 @@ def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
             on_tick(count)
     if count == 0:
         raise ReplayError("no ticks to replay")
+    for i, est in estimators.items():  # staleness is judged by the receiver, as live
+        for j, counter in est.counters.items():
+            if counter["stale"]:
+                net.mark_stale(j, i, counter["stale"])
     return ReplayResult(count, final, windows, net.stats(), estimators)

@@ -136,7 +136,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "share": {
         **_HEADER,
         "vel": required("vec2"),  # i's contact velocity at tick k, m/s
-        "deg": required("pos_int"),
+        "deg": required("tick"),  # 0 while every edge is dropped
         "zij": required("id_map_vec2"),  # i's raw edge estimates toward each neighbour
         "z": nullable("vec2"),
         "xf": nullable("vec2"),

@@ -46,10 +46,19 @@ class DelayedDelivery(Generic[M]):
         """Copies held for a later delivery time."""
         return len(self._held)
 
-    def submit(self, msg: M, t_send_local: float) -> None:
-        """Judge ``msg`` as sent at ``t_send_local`` (loop seconds, usually ``loop.time()``)."""
+    def submit(self, msg: M, t_send_local: float, t_send_plan: float | None = None) -> None:
+        """Judge ``msg`` as sent at ``t_send_local`` (loop seconds, usually ``loop.time()``).
+
+        ``t_send_plan``: the send time on the fault plan's own clock (the rig time of the message,
+        so that scheduled partitions and changes happen at the same rig time as offline); the
+        delays it gives are then counted from ``t_send_local``.
+        """
         now = self._loop.time()
-        for when in self._link.transmit(t_send_local):
+        if t_send_plan is None:
+            times = self._link.transmit(t_send_local)
+        else:
+            times = [t_send_local + (d - t_send_plan) for d in self._link.transmit(t_send_plan)]
+        for when in times:
             if when <= now and not self._held:
                 self._call(msg)
             else:

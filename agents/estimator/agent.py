@@ -24,7 +24,7 @@ from operator import attrgetter
 
 from agents.estimator.centroid import centroid_step
 from agents.estimator.config import EstimatorConfig
-from agents.estimator.consensus import CascadedConsensus
+from agents.estimator.consensus import CascadedConsensus, ProportionalIntegralConsensus
 from agents.estimator.edge import EdgeEstimator
 from agents.estimator.mass import DifferencedMassRegression, FilteredMassRegression
 from agents.estimator.messages import Estimate, Measurement, Share
@@ -63,8 +63,10 @@ class AgentEstimator:
         self._hist_order: deque[int] = deque()
         self.k: int | None = None
         self.t: float | None = None
-        self.z: Vec2 = ZERO
-        self.consensus: CascadedConsensus | None = None
+        # ẑ_i; None while a late joiner waits for its edges (it then takes no part in stage 5).
+        self.z: Vec2 | None = ZERO
+        self._first_contact = True
+        self.consensus: CascadedConsensus | ProportionalIntegralConsensus | None = None
         self._u_prev: tuple[float, float, float] | None = None
         self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
         self.omega_raw: float | None = None
@@ -143,6 +145,8 @@ class AgentEstimator:
             if view is None:
                 hops = 0
                 continue
+            if view.k < k - 1:
+                self.counters[j]["stale"] += 1  # the one-tick-late message has not arrived
             if view.ready < hops:
                 hops = view.ready
             w = 1.0 / (1.0 + (deg if deg > view.deg else view.deg))
@@ -153,8 +157,16 @@ class AgentEstimator:
         self._zij_hist[k] = raw
 
         # Stage 5: centroid, with every state brought to this tick by the rigid rotation.
-        own = rotated(self.z, dt) if rot_rate else self.z
-        self.z = z = centroid_step(own, terms, cfg.centroid_leak)
+        if self.z is not None:
+            own = rotated(self.z, dt) if rot_rate else self.z
+            self.z = centroid_step(own, terms, cfg.centroid_leak)
+        elif all_ready and terms:
+            # A late joiner (restarted while the others ran) starts from a neighbour's state and
+            # the edge between them, ẑ_i = ẑ_j + ẑ_ij, instead of 0: Σ ẑ stays ≈ 0.
+            _, zj, e = terms[0]
+            self.z = (zj[0] + e[0], zj[1] + e[1])
+            log.info("agent %d joined a running network: ẑ_i taken from a neighbour", self.i)
+        z = self.z if self.z is not None else ZERO
 
         # Stage 6: ω from the edges, when they brought a new sample.
         new_omega = bool(omegas) and sample_t != self._omega_sample_t
@@ -169,7 +181,10 @@ class AgentEstimator:
         r = (f[0], f[1], -z[1] * f[0] + z[0] * f[1] + meas.tau)
         cons = self.consensus
         if cons is None:
-            cons = self.consensus = CascadedConsensus(cfg.consensus_order, r)
+            cons = self.consensus = (
+                CascadedConsensus(cfg.consensus_order, r) if cfg.consensus == "first-order" else
+                ProportionalIntegralConsensus(r, anchor=cfg.pi_anchor, gain_p=cfg.pi_gain_p,
+                                              gain_i=cfg.pi_gain_i))
         else:
             cons.step(r, [(w, view.consensus) for w, view in heard])
         mean = cons.value
@@ -224,11 +239,11 @@ class AgentEstimator:
         phase = ("complete" if m is not None else "dynamic" if obs is not None
                  else "centroid" if self.edges_ready_at is not None else "kinematic")
         self.k, self.t = k, t
-        share = Share(sender=self.i, k=k, t=t, vel=meas.vel, deg=deg, zij=raw, z=z,
+        share = Share(sender=self.i, k=k, t=t, vel=meas.vel, deg=deg, zij=raw, z=self.z,
                       consensus=tuple(cons.x), omega=omega_hat, ready=self.ready_hops)
         estimate = Estimate(
             agent=self.i, k=k, t=t, omega=omega_hat,
-            z=z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c, f_mean=f_mean,
+            z=self.z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c, f_mean=f_mean,
             eta=eta_total if centroid_ok else None,
             d={j: self.edges[j].d for j in self.neighbours}, phase=phase)
         return share, estimate
@@ -257,6 +272,10 @@ class AgentEstimator:
                 self.counters[j]["old"] += 1
                 continue
             views[j] = share
+            if self._first_contact:
+                self._first_contact = False
+                if share.ready > 0 and self.edges_ready_at is None:
+                    self.z = None  # the network was running before us
             mine = hist.get(share.k)
             if mine is None:
                 self.counters[j]["unpaired"] += 1

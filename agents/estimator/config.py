@@ -91,9 +91,14 @@ class EstimatorConfig:
 
     Stages 7-8: consensus (`consensus`)
       "first-order"  Zhu & Martínez's dynamic average consensus (thesis §5).
-      consensus_order  stages in cascade (1 = the thesis). Each stage divides the tracking error of
-                     a changing average by roughly (1 - λ₂(W))/(ω Ts) at the price of one more value
-                     per message; 2 brings f̃ and η̃ from ~1 % to ~0.01 % on line4.
+      "pi"           Freeman et al.'s proportional-integral estimator with input feed-forward
+                     (consensus.py): a lost message leaves a transient instead of a permanent
+                     offset; slower to settle disagreements. For experiments under loss.
+      pi_anchor, pi_gain_p, pi_gain_i  its ρ (per tick), κ_P and κ_I.
+      consensus_order  stages in cascade (1 = the thesis; "first-order" only). Each stage divides
+                     the tracking error of a changing average by roughly (1 - λ₂(W))/(ω Ts), at the
+                     price of one more value per message; 2 brings f̃ and η̃ from ~1 % to ~0.01 %
+                     on line4.
     """
 
     ts: float = 0.002
@@ -141,6 +146,9 @@ class EstimatorConfig:
 
     consensus: str = "first-order"
     consensus_order: int = 2
+    pi_anchor: float = 0.02
+    pi_gain_p: float = 1.0
+    pi_gain_i: float = 0.3
 
     def __post_init__(self) -> None:
         choices = {
@@ -149,7 +157,7 @@ class EstimatorConfig:
             "observer": ("kalman", "thesis"),
             "mass_method": ("filtered", "differenced"),
             "mass_friction": ("none", "viscous", "coulomb"),
-            "consensus": ("first-order",),
+            "consensus": ("first-order", "pi"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

@@ -73,3 +73,55 @@ class CascadedConsensus:
     @property
     def value(self) -> tuple[float, ...]:
         return self.x[-1]
+
+
+class ProportionalIntegralConsensus:
+    """A loss-tolerant dynamic average consensus (Freeman, Yang & Lynch 2006, the "PI" estimator
+    of Kia et al.'s tutorial, IEEE CSM 2019), with the first-order scheme's input feed-forward:
+
+        x_i(t+1) = x_i + Δr_i + ρ (r_i - x_i) - κ_P Σ_j W_ij (x_i - x_j) + κ_I Σ_j W_ij (w_i - w_j)
+        w_i(t+1) = w_i - κ_I Σ_j W_ij (x_i - x_j)
+
+    The integral state w enters only through the graph Laplacian, whose column sums vanish, so
+    whatever a lost or late message does to w, the mean of x is pulled back to the mean of r by
+    the anchor ρ(r_i - x_i) with time constant Ts/ρ: a missed increment leaves a transient, not the
+    permanent offset (or random walk under one-way loss) of the first-order scheme. With every
+    message delivered the feed-forward keeps the mean exact, as in the first-order scheme. The
+    price: the anchor pulls each x_i towards its own r_i, which the integral term must undo, so
+    disagreement errors settle more slowly (time constant ~ 1/(κ_I² λ₂)).
+
+    States shared with neighbours: (x, w), the two "stages" of `states()`.
+    anchor ρ per tick (default 0.02: 0.1 s at 500 Hz), gain_p κ_P, gain_i κ_I.
+    """
+
+    def __init__(self, r0: Sequence[float], *, anchor: float = 0.02, gain_p: float = 1.0,
+                 gain_i: float = 0.3) -> None:
+        r = tuple(r0)
+        self.x: list[tuple[float, ...]] = [r, tuple(0.0 for _ in r)]
+        self._r_prev = r
+        self.anchor = anchor
+        self.gain_p = gain_p
+        self.gain_i = gain_i
+
+    def step(self, r: Sequence[float],
+             neighbours: Sequence[tuple[float, Sequence[Sequence[float]]]]) -> None:
+        x, w = self.x
+        inp = tuple(r)
+        dim = len(inp)
+        rho, kp, ki = self.anchor, self.gain_p, self.gain_i
+        nx = [x[c] + inp[c] - self._r_prev[c] + rho * (inp[c] - x[c]) for c in range(dim)]
+        nw = list(w)
+        for weight, states in neighbours:
+            if len(states) < 2:
+                continue
+            xj, wj = states[0], states[1]
+            for c in range(dim):
+                dx = x[c] - xj[c]
+                nx[c] += weight * (ki * (w[c] - wj[c]) - kp * dx)
+                nw[c] -= weight * ki * dx
+        self._r_prev = inp
+        self.x = [tuple(nx), tuple(nw)]
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        return self.x[0]

@@ -1,0 +1,51 @@
+"""The live table of `agents up`: per agent its tick, estimates, errors against truth, message
+rate, staleness and latency; the rig's tick, timing and state underneath."""
+
+from __future__ import annotations
+
+from rich.table import Table
+
+from agents.processes import ManagedProcess
+from agents.run_state import RunState
+
+
+def _f(x: float | None, fmt: str = ".3g") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def _v(v: tuple[float, float] | None) -> str:
+    return "-" if v is None else f"{v[0]:+.3f},{v[1]:+.3f}"
+
+
+def live_table(state: RunState, children: dict[str, ManagedProcess], title: str) -> Table:
+    table = Table(title=title, title_justify="left", expand=False)
+    for col in ("agent", "tick", "phase", "ω", "ẑ_C", "J", "m", "err ω", "err ẑ_C", "err J",
+                "err m", "msg/s", "stale", "lat p99 ms", "up"):
+        table.add_column(col, justify="right")
+    for a in state.agents:
+        view = state.views[a]
+        e = view.estimate
+        err = view.errors or {}
+        h = view.health
+        stale = sum(n.get("stale", 0) for n in h.get("neighbours", {}).values())
+        lat = (h.get("latency_ms") or {}).get("p99")
+        child = children.get(f"agent {a}")
+        up = "yes" if child and child.running else "restarting" if child and not child.failed \
+            else "no"
+        if child and child.restarts:
+            up += f" ({child.restarts}r)"
+        table.add_row(
+            str(a), str(e.k) if e else "-", e.phase if e else "-", _f(e.omega if e else None),
+            _v(e.z_c if e else None), _f(e.J if e else None), _f(e.m if e else None),
+            _f(err.get("omega"), ".1e"), _f(err.get("z_c"), ".1e"), _f(err.get("J"), ".1e"),
+            _f(err.get("m"), ".1e"), f"{view.rate_hz:.0f}", str(stale), _f(lat, ".2f"), up)
+    st = state.status
+    rig = children.get("hardware")
+    rotors = st.get("rotor_hz")
+    table.caption = (
+        f"rig: tick {state.rig_k if state.rig_k is not None else '-'}  t={state.rig_t:.1f}s  "
+        f"late ticks {st.get('late_ticks', '-')}  rotors "
+        f"{' '.join(f'{r:.0f}' for r in rotors) if rotors else '-'} Hz  "
+        f"state {st.get('state', 'running' if rig and rig.running else '-')}"
+        + (f"  fault {st['fault']}" if st.get("fault") else ""))
+    return table

@@ -1,0 +1,113 @@
+"""What the supervisor knows about a live run: latest estimates, truth, rig status, health.
+
+Fed from Zenoh (through the bridge, on the supervisor's loop); read by the live table and by the
+run summary. Errors against truth pair an estimate with the truth of the same tick.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+from agents.estimator.messages import Estimate
+from agents.scoring import estimate_errors
+from agents.wire import estimate_from_wire
+from hardware.sim.load import Truth
+
+TRUTH_HISTORY = 2000  # ticks of truth kept for pairing (4 s at 500 Hz)
+
+
+def truth_from_wire(msg: dict[str, Any]) -> Truth:
+    def vec(v: Any) -> tuple[float, float]:
+        return (float(v[0]), float(v[1]))
+
+    contacts = tuple(vec(c) for c in msg["contacts"])
+    n = len(contacts)
+    g = (sum(c[0] for c in contacts) / n, sum(c[1] for c in contacts) / n) if n else (0.0, 0.0)
+    p_c = vec(msg["p_c"])
+    z = tuple(vec(x) for x in msg["z"]) if msg.get("z") else \
+        tuple((c[0] - g[0], c[1] - g[1]) for c in contacts)
+    z_c = vec(msg["z_c"]) if msg.get("z_c") else (g[0] - p_c[0], g[1] - p_c[1])
+    return Truth(t=msg["t"], p_c=p_c, theta=msg["theta"], v_c=vec(msg["v_c"]),
+                 omega=msg["omega"], contacts=contacts, contact_velocities=(), z=z, z_c=z_c,
+                 m=msg["m"], J=msg["J"])
+
+
+@dataclass
+class AgentView:
+    estimate: Estimate | None = None
+    errors: dict[str, float | None] | None = None
+    health: dict[str, Any] = field(default_factory=dict)
+    count: int = 0
+    rate_hz: float = 0.0
+    lat_ms: float | None = None
+    _rate_mark: tuple[float, int] = (0.0, 0)
+
+
+class RunState:
+    def __init__(self, agents: tuple[int, ...]) -> None:
+        self.agents = agents
+        self.index = {a: i for i, a in enumerate(agents)}
+        self.views = {a: AgentView() for a in agents}
+        self.truths: OrderedDict[int, Truth] = OrderedDict()
+        self.status: dict[str, Any] = {}
+        self.alive: set[str] = set()
+        self.stops: list[dict[str, Any]] = []
+        self.stop_requested: str | None = None
+        self.rig_t = 0.0
+        self.rig_k: int | None = None
+
+    def on_truth(self, msg: dict[str, Any]) -> None:
+        tr = truth_from_wire(msg)
+        self.truths[msg["k"]] = tr
+        self.rig_k, self.rig_t = msg["k"], msg["t"]
+        while len(self.truths) > TRUTH_HISTORY:
+            self.truths.popitem(last=False)
+
+    def on_estimate(self, agent: int, msg: dict[str, Any]) -> None:
+        view = self.views.get(agent)
+        if view is None:
+            return
+        if "health" in msg:
+            view.health = msg["health"]
+        if msg.get("final"):
+            return
+        est = estimate_from_wire(agent, msg)
+        view.estimate = est
+        view.count += 1
+        view.lat_ms = msg.get("lat_ms")
+        truth = self.truths.get(est.k)
+        if truth is not None and len(truth.z) == len(self.agents):
+            view.errors = estimate_errors(est, truth, self.index[agent])
+
+    def on_status(self, msg: dict[str, Any]) -> None:
+        self.status = msg
+        if msg.get("state") == "stopped" and msg.get("reason"):
+            self.add_stop("rig", str(msg["reason"]), msg.get("t"))
+
+    def on_stop(self, msg: dict[str, Any]) -> None:
+        reason = str(msg.get("reason", "stop"))
+        if self.stop_requested is None:
+            self.stop_requested = reason
+
+    def add_stop(self, process: str, reason: str, t: float | None = None) -> None:
+        entry = {"t": self.rig_t if t is None else t, "process": process, "reason": reason}
+        if entry not in self.stops:
+            self.stops.append(entry)
+
+    def update_rates(self) -> None:
+        now = time.monotonic()
+        for view in self.views.values():
+            t0, c0 = view._rate_mark
+            if t0:
+                view.rate_hz = (view.count - c0) / max(now - t0, 1e-9)
+            view._rate_mark = (now, view.count)
+
+    def errors_finite(self, agent: int) -> dict[str, float | None] | None:
+        e = self.views[agent].errors
+        if e is None:
+            return None
+        return {q: (None if v is None or not math.isfinite(v) else v) for q, v in e.items()}
