@@ -1,0 +1,579 @@
+"""The real ROSPO rig as a :class:`~hardware.backend.RigBackend` (``--rig rospo``).
+
+It drives three links on the hardware process's event loop — the ESC link
+(:class:`~hardware.rospo.esc.EscDriver`, tk3, its own 1 kHz command tick), the servo link
+(:class:`~hardware.rospo.servo.ServoDriver`) and the NatNet client
+(:class:`~hardware.rospo.mocap.MocapClient`) — and turns what they report into one
+:class:`~hardware.backend.RigTick` per tick (DESIGN.md, "The real rig"):
+
+* **force** of agent i: the *measured* rotor speed w (ESC motor data, Hz) and servo angle s
+  (servo feedback, rad from neutral), ``f = k_w w |w| (cos a, sin a)`` with
+  ``a = ψ + zero_offset_i + s`` (``hardware/forces.py``; ψ the platform yaw from mocap,
+  ``zero_offset_i`` the body-frame direction of turret i at servo neutral);
+* **velocity** of agent i's contact point: turret i's rigid body through
+  :class:`~hardware.pose_velocity.PlanarVelocityTracker` (the smoothing of the simulated rig);
+  without a turret body (``turrets = []``) or while it is untracked, the platform body's velocity
+  at the turret's configured offset;
+* **truth**: the platform state from mocap (smoothed pose and rates, the CoM at ``com_offset_m``,
+  contacts from the turret bodies), mass and inertia from the configuration; None while the
+  platform is untracked;
+* **status**: rotor_hz, servo_rad, battery_v, armed, fault, rig = "rospo" (+ phase, tracked).
+
+Commands (closed loop, agent id -> world force in N) become rotor speeds and servo angles through
+the inverse in ``hardware/forces.py``, clamped to the speed limits (ceiling ``max_speed_hz``) and
+the servo calibration limits. ``commands`` holds each agent's latest command, as the hardware
+process keeps them (``hardware/process.py``: one new tuple per received command message): an
+entry that is the *same object* as at the previous tick is nothing new from that agent, a new
+object (even with an equal value) is a new command, a missing entry keeps the previous one.
+
+Open loop (``commands`` None) the rig excites the platform itself, as the simulated rig does: the
+desired motion of :class:`~hardware.sim.excitation.ExcitationProfile` (ω of constant sign, a
+Lissajous CoM velocity; its clock starts with the first armed tick) tracked with feedback on the
+*mocap-derived* state, ``F = m (v̇_d + k_v (v_d - v_C))``, ``τ = J (ω̇_d + k_ω (ω_d - ω))``, split
+over the contacts as ``f_i = F/n + c Q z_i``, ``c = (τ - (Q z_C)ᵀ F) / Σ‖z_j‖²`` (the minimum-norm
+split of ``hardware/sim/excitation.py``), with the configured mass, inertia and CoM. Without
+``arm`` nothing is computed and nothing moves.
+
+Safety (DESIGN.md; every stop is kept with its rig time in :attr:`RospoRig.stop_reasons`):
+
+* the motors spin only with ``arm`` — without it :meth:`EscDriver.arm` is never called, and the
+  ESC session then never produces a ``g``; the servos are not commanded either;
+* motors start only once every agent has a command and the platform is tracked;
+* a command older than ``command_timeout_s`` (the *oldest* agent's): the ESC session ramps the
+  speeds down over ``ramp_down_s`` and stops (the set-point's time handed to the session is that
+  of the oldest command, so the timeout counts from when the agent fell silent);
+* an ESC emergency flag, a motor that stops spinning, motor data that stops, ESC or servo serial
+  loss; while the motors run, servo feedback silence or the platform untracked for longer than
+  ``mocap_timeout_s``: motors stopped at once (``x``), and the first stop reason is the status
+  ``fault`` (which ends the run, ``hardware/process.py``);
+* :meth:`RospoRig.stop` sends ``x`` before anything else, may be called any number of times, and
+  every stop is final for the run (the ESC session disarms; a new run needs ``--arm`` again).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import logging
+import math
+from collections import Counter
+from collections.abc import Awaitable, Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+from hardware import forces
+from hardware.backend import AgentMeasurement, RigTick, Vec2
+from hardware.pose_velocity import (
+    PlanarPose,
+    PlanarVelocity,
+    PlanarVelocityTracker,
+    planar_pose,
+    point_velocity,
+)
+from hardware.rospo import esc_protocol as ep
+from hardware.rospo import servo_protocol as sp
+from hardware.rospo import tk3
+from hardware.rospo.config import RigConfig, RigConfigError, load_rig_config
+from hardware.rospo.esc import EscDriver, SerialLinkError
+from hardware.rospo.mocap import MocapClient, MocapError, RigidBodyFrame
+from hardware.rospo.natnet import ModelDefinitions
+from hardware.rospo.servo import ServoDriver, ServoLinkError
+from hardware.sim.excitation import ExcitationProfile
+
+if TYPE_CHECKING:
+    from hardware.rospo.emulated_rig import EmulatedRig
+
+log = logging.getLogger(__name__)
+
+RIG_NAME = "rospo"
+
+STALE_NO_MOTOR_DATA = "no_motor_data"
+STALE_NO_SERVO_FEEDBACK = "no_servo_feedback"
+STALE_NO_YAW = "no_platform_yaw"
+STALE_NO_VELOCITY = "no_velocity"
+VELOCITY_FROM_PLATFORM = "velocity_from_platform"
+
+
+class RigStartError(RuntimeError):
+    """A rig device could not be opened or did not answer (one-line message)."""
+
+
+class RigOptions(Protocol):
+    """What the backend reads of the hardware process's ``HardwareOptions``."""
+
+    arm: bool
+    agents: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class _Resolved:
+    platform: int
+    turrets: tuple[int | None, ...]
+
+
+class RospoRig:
+    """The ``RigBackend`` of the real rig. Build it with :meth:`from_config`."""
+
+    def __init__(self, config: RigConfig, agents: Sequence[int], *, arm: bool = False,
+                 emulated: EmulatedRig | None = None) -> None:
+        agents = tuple(agents)
+        if len(agents) != config.n_agents:
+            raise RigConfigError(f"{config.source}: [esc] motors: {config.n_agents} motors for "
+                                 f"{len(agents)} agents {list(agents)}")
+        self.agents = agents
+        self.config = config
+        self.arm_requested = bool(arm)
+        self._emulated = emulated
+        self._owns_emulated = False
+        p = config.platform
+        self.models = tuple(
+            forces.ThrustModel(k_w=p.thrust_coefficient, speed_min_hz=p.speed_limits_hz[0],
+                               speed_max_hz=config.safety.max_speed_hz,
+                               servo_min_rad=lo, servo_max_rad=hi, reversible=False)
+            for lo, hi in config.servo.limits_rad)
+        self.tracker = PlanarVelocityTracker(up_axis=config.mocap.up_axis)
+        self.esc: EscDriver | None = None
+        self.servo: ServoDriver | None = None
+        self.mocap: MocapClient | None = None
+        self.stale: Counter[str] = Counter()
+        self._rejections = tk3.RejectionLog(log, "rig command")
+        self.limited_commands: Counter[str] = Counter()
+        self._bodies: _Resolved | None = None
+        self._stops: list[tuple[float, str]] = []
+        self._halted = False
+        self._own_stop: str | None = None
+        self._t = 0.0
+        self._t_loop: float | None = None
+        self._platform_pose: PlanarPose | None = None
+        self._platform_seen: float = -math.inf
+        self._command_f: dict[int, Vec2] = {}
+        self._command_t: dict[int, float] = {}
+        self._command_obj: dict[int, object] = {}
+        self._last_meas: dict[int, AgentMeasurement] = {
+            a: AgentMeasurement((0.0, 0.0), (0.0, 0.0)) for a in agents}
+        self._start_task: asyncio.Task[None] | None = None
+        self._opened = False
+        self.excitation_profile = ExcitationProfile()
+        self._excitation_t0: float | None = None
+
+    @classmethod
+    def from_config(cls, path: str | Path, opts: RigOptions, *,
+                    emulated: EmulatedRig | None = None) -> RospoRig:
+        """The backend for the rig file ``path`` (``--rig-config``) and the hardware options
+        (``opts.arm``, ``opts.agents``). With ``[emulate] enabled = true`` and no ``emulated``
+        handle given, the backend starts the emulated rig itself when entered, and stops it on
+        exit. Raises :class:`~hardware.rospo.config.RigConfigError`."""
+        return cls(load_rig_config(path), opts.agents, arm=opts.arm, emulated=emulated)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def stop_reasons(self) -> list[tuple[float, str]]:
+        """(rig time s, reason) of every stop: ours, and the ESC session's own."""
+        return list(self._stops)
+
+    @property
+    def rejected_commands(self) -> Counter[str]:
+        """Commands refused, by reason (unknown_agent, not_a_vector, not_finite)."""
+        return self._rejections.counts
+
+    @property
+    def emulated(self) -> EmulatedRig | None:
+        """The emulated rig the backend runs against (its own or the one given), if any."""
+        return self._emulated
+
+    @property
+    def halted(self) -> bool:
+        """True after any stop: the motors stay stopped for the rest of the run."""
+        return self._halted
+
+    @property
+    def motors_active(self) -> bool:
+        return self.esc is not None and self.esc.phase in (
+            ep.Phase.STARTING, ep.Phase.RUNNING, ep.Phase.RAMPING_DOWN)
+
+    def rig_time(self, loop_now: float | None = None) -> float:
+        """Rig time (s) at loop time ``loop_now``: the last tick's time plus the time since."""
+        if self._t_loop is None:
+            return self._t
+        if loop_now is None:
+            loop_now = asyncio.get_running_loop().time()
+        return self._t + max(0.0, loop_now - self._t_loop)
+
+    def platform_age_s(self, loop_now: float) -> float:
+        """Seconds since the platform was last seen tracked (inf if never)."""
+        return loop_now - self._platform_seen
+
+    # ------------------------------------------------------------------ life cycle
+
+    async def __aenter__(self) -> RospoRig:
+        cfg = self.config
+        try:
+            if cfg.needs_emulated_devices():
+                if self._emulated is None:
+                    from hardware.rospo.emulated_rig import start_emulated_rig
+
+                    self._emulated = await asyncio.to_thread(start_emulated_rig, cfg)
+                    self._owns_emulated = True
+                cfg = self.config = self._emulated.config
+            await self._open_devices(cfg)
+        except BaseException:
+            await self._close_all()
+            raise
+        self._opened = True
+        if self.arm_requested:
+            assert self.esc is not None
+            self.esc.arm()
+        log.info("rospo rig ready: ESC %s, servos %s, Motive %s:%d, platform body %s; %s",
+                 cfg.esc.port, cfg.servo.port, cfg.mocap.server, cfg.mocap.command_port,
+                 self._bodies.platform if self._bodies else "?",
+                 "ARMED" if self.arm_requested else "not armed (the motors will not spin)")
+        return self
+
+    async def _open_devices(self, cfg: RigConfig) -> None:
+        esc = EscDriver(cfg.esc.port, cfg.esc.baud, cfg.esc_config(), on_event=self._on_esc_event)
+        self.esc = esc
+        try:
+            firmware = await esc.open()
+        except (SerialLinkError, ep.EscError) as exc:
+            raise RigStartError(f"ESC link: {exc}") from None
+        log.info("Flight-Ctrl %s on %s at %s baud", firmware.text, cfg.esc.port, esc.baud)
+
+        servo = ServoDriver(cfg.servo.port, cfg.servo.baud, cfg.servo_config())
+        self.servo = servo
+        try:
+            identity = await servo.open()
+        except ServoLinkError as exc:
+            raise RigStartError(f"servo link: {exc}") from None
+        log.info("servo board %s on %s", identity.text, cfg.servo.port)
+
+        client = MocapClient(cfg.mocap_config(), on_frame=self._on_frame,
+                             on_models=self._on_models)
+        self.mocap = client
+        try:
+            await client.start()
+            self._bodies = self._resolve(client)
+        except MocapError as exc:
+            raise RigStartError(f"motion capture: {exc}") from None
+
+    def _resolve(self, client: MocapClient) -> _Resolved:
+        m = self.config.mocap
+        turrets = tuple(client.resolve(b) for b in m.turrets) or (None,) * len(self.agents)
+        return _Resolved(client.resolve(m.platform), turrets)
+
+    async def __aexit__(self, *exc: object) -> None:
+        if self.motors_active:
+            await self.stop("rig closed")
+        await self._close_all()
+
+    async def _close_all(self) -> None:
+        """Close the links, the ESC first (its exit sequence: lowest speed, x, periods 0)."""
+        self._opened = False
+        task, self._start_task = self._start_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        closers: list[tuple[str, Callable[[], Awaitable[None]]]] = []
+        if self.esc is not None:
+            closers.append(("ESC link", functools.partial(self.esc.close, "rig closed")))
+        if self.servo is not None:
+            closers.append(("servo link", self.servo.close))
+        if self.mocap is not None:
+            closers.append(("motion capture", self.mocap.close))
+        if self._emulated is not None and self._owns_emulated:
+            closers.append(("emulated rig", functools.partial(asyncio.to_thread,
+                                                              self._emulated.close)))
+        for name, close in closers:
+            try:
+                await close()
+            except Exception:  # one failing close must not leave the others open
+                log.exception("closing the %s failed", name)
+
+    async def stop(self, reason: str) -> None:
+        """Stop the motors now (``x`` written before anything else) and keep ``reason``."""
+        self._halt(reason)
+
+    def _halt(self, reason: str) -> None:
+        self._halted = True
+        esc = self.esc
+        if esc is not None:
+            self._own_stop = reason
+            try:
+                esc.stop(reason)
+            finally:
+                self._own_stop = None
+        self._stops.append((self.rig_time(), reason))
+        log.warning("rospo rig stop at t=%.3f s: %s", self._stops[-1][0], reason)
+
+    # ------------------------------------------------------------------ events from the links
+
+    def _on_esc_event(self, event: ep.Event) -> None:
+        if isinstance(event, ep.Stopped) and event.reason != self._own_stop:
+            # the ESC session stopped by itself (emergency, stale set-point, serial loss, ...)
+            self._halted = True
+            self._stops.append((self.rig_time(), event.reason))
+            log.warning("rospo rig: ESC stopped the motors: %s", event.reason)
+
+    def _on_models(self, models: ModelDefinitions) -> None:
+        if self.mocap is None:
+            return
+        try:
+            self._bodies = self._resolve(self.mocap)
+        except MocapError as exc:
+            log.error("mocap models changed: %s (keeping the previous rigid-body ids)", exc)
+
+    def _on_frame(self, frame: RigidBodyFrame) -> None:
+        bodies = self._bodies
+        if bodies is None:
+            return
+        ours = {bodies.platform, *(b for b in bodies.turrets if b is not None)}
+        poses = {i: p for i, p in frame.bodies.items() if i in ours}
+        self.tracker.update(frame.frame_number, frame.time_s, poses, frame.models_changed)
+        pose = poses.get(bodies.platform)
+        planar = planar_pose(pose, self.config.mocap.up_axis) if pose is not None else None
+        if planar is not None:
+            self._platform_pose = planar
+            self._platform_seen = frame.received_at
+
+    # ------------------------------------------------------------------ the tick
+
+    async def tick(self, k: int, t: float, commands: dict[int, Vec2] | None) -> RigTick:
+        loop_now = asyncio.get_running_loop().time()
+        self._t, self._t_loop = t, loop_now
+        if self._opened:
+            self._check_safety(loop_now)
+            if commands is None and self.arm_requested and not self._halted:
+                commands = self._excitation(t)
+            if commands is not None:
+                self._take_commands(commands, loop_now)
+                self._drive(loop_now)
+        meas = {a: self._measure(i, a) for i, a in enumerate(self.agents)}
+        return RigTick(k, t, meas, self._truth(), self._status(loop_now))
+
+    def _check_safety(self, loop_now: float) -> None:
+        if self._halted:
+            return  # stopped for good; the ESC session repeats x while a motor still spins
+        reason = self._fault(loop_now)
+        if reason is not None:
+            self._halt(reason)
+
+    def _fault(self, loop_now: float) -> str | None:
+        """Why the motors must stop now, or None."""
+        esc, servo = self.esc, self.servo
+        if esc is not None and esc.failure is not None:
+            return f"ESC link lost: {esc.failure}"
+        if servo is not None and servo.failure is not None:
+            return f"servo link lost: {servo.failure}"
+        if not (self.motors_active or self._start_task is not None):
+            return None  # a silent servo board or a lost platform only matter while motors run
+        if servo is not None and not servo.link_ok:
+            return "servo link silent (no feedback)"
+        age = self.platform_age_s(loop_now)
+        limit = self.config.safety.mocap_timeout_s
+        if not math.isfinite(age):
+            return "mocap: platform never tracked"
+        if age > limit:
+            return f"mocap: platform untracked for {age:.2f} s (> {limit:g} s)"
+        return None
+
+    def _excitation(self, t: float) -> dict[int, Vec2] | None:
+        """Open-loop forces (N, world) from the excitation profile and the mocap state."""
+        truth = self._truth()
+        if truth is None:
+            return None
+        if self._excitation_t0 is None:
+            self._excitation_t0 = t
+        p = self.excitation_profile
+        v_d, a_d, w_d, dw_d = p.desired(t - self._excitation_t0)
+        m, J = self.config.platform.mass_kg, self.config.platform.inertia_kg_m2
+        v_c: list[float] = truth["v_c"]  # type: ignore[assignment]
+        omega: float = truth["omega"]  # type: ignore[assignment]
+        z_c: list[float] = truth["z_c"]  # type: ignore[assignment]
+        z: list[list[float]] = truth["z"]  # type: ignore[assignment]
+        F = (m * (a_d[0] + p.k_v * (v_d[0] - v_c[0])), m * (a_d[1] + p.k_v * (v_d[1] - v_c[1])))
+        tau = J * (dw_d + p.k_omega * (w_d - omega))
+        spread = sum(zx * zx + zy * zy for zx, zy in z)
+        c = (tau - (-z_c[1] * F[0] + z_c[0] * F[1])) / spread if spread > 0 else 0.0
+        n = len(z)
+        return {a: (F[0] / n - c * zi[1], F[1] / n + c * zi[0]) for a, zi in zip(self.agents, z)}
+
+    def _take_commands(self, commands: Mapping[int, Vec2], loop_now: float) -> None:
+        for agent, value in commands.items():
+            if value is self._command_obj.get(agent):
+                continue  # the object passed last tick: no new command from this agent
+            self._command_obj[agent] = value
+            if agent not in self._last_meas:
+                self._rejections.add("unknown_agent", repr(agent))
+                continue
+            try:
+                fx, fy = float(value[0]), float(value[1])
+            except (TypeError, ValueError, IndexError, KeyError):
+                self._rejections.add("not_a_vector", f"agent {agent}: {value!r}")
+                continue
+            if not (math.isfinite(fx) and math.isfinite(fy)):
+                self._rejections.add("not_finite", f"agent {agent}: {value!r}")
+                continue
+            self._command_f[agent] = (fx, fy)
+            self._command_t[agent] = loop_now
+
+    def _drive(self, loop_now: float) -> None:
+        if not self.arm_requested or self._halted or len(self._command_f) < len(self.agents):
+            return
+        esc, servo = self.esc, self.servo
+        assert esc is not None and servo is not None
+        yaw = self._platform_pose.yaw if self._platform_pose is not None else None
+        if yaw is None or self.platform_age_s(loop_now) > self.config.safety.mocap_timeout_s:
+            return  # no heading, no direction: nothing is commanded (and nothing starts)
+        speeds, angles = self._inverse(yaw)
+        channels = self.config.servo.channels
+        servo_angles = [0.0] * sp.SERVOS
+        for channel, angle in zip(channels, angles, strict=True):
+            servo_angles[channel - 1] = angle
+        servo.set_angles(servo_angles)
+        if esc.phase is ep.Phase.IDLE and self._start_task is None:
+            self._start_task = asyncio.get_running_loop().create_task(self._start_motors())
+        if esc.phase in (ep.Phase.STARTING, ep.Phase.RUNNING):
+            oldest = min(self._command_t[a] for a in self.agents)
+            # the session's set-point age is the oldest agent's command age: a silent agent
+            # makes the whole rig ramp down command_timeout_s after its last command
+            esc.session.set_speeds(speeds, oldest)
+
+    def _inverse(self, yaw: float) -> tuple[list[float], list[float]]:
+        servo = self.servo
+        feedback = servo.feedback if servo is not None else None
+        speeds: list[float] = []
+        angles: list[float] = []
+        for i, agent in enumerate(self.agents):
+            channel = self.config.servo.channels[i]
+            now = feedback.position_rad[channel - 1] if feedback is not None else 0.0
+            command = forces.turret_command(self._command_f[agent],
+                                            yaw + self.config.servo.zero_offsets_rad[i],
+                                            self.models[i], now)
+            if command.limited is not None:
+                self.limited_commands[command.limited] += 1
+            speeds.append(command.rotor_hz)
+            angles.append(command.servo_rad)
+        return speeds, angles
+
+    async def _start_motors(self) -> None:
+        esc = self.esc
+        assert esc is not None
+        try:
+            await esc.start()
+            log.info("rospo rig: all motors spinning")
+        except (ep.EscError, SerialLinkError) as exc:
+            # the ESC session has already stopped and recorded why (Stopped event)
+            log.error("rospo rig: motor start failed: %s", exc)
+            self._halted = True
+        finally:
+            self._start_task = None
+
+    # ------------------------------------------------------------------ measurements
+
+    def _rotor_hz(self, i: int) -> float | None:
+        if self.esc is None:
+            return None
+        data = self.esc.motors.get(self.config.esc.motors[i])
+        return None if data is None else data.speed_hz
+
+    def _servo_rad(self, i: int) -> float | None:
+        feedback = self.servo.feedback if self.servo is not None else None
+        if feedback is None:
+            return None
+        return feedback.position_rad[self.config.servo.channels[i] - 1]
+
+    def _measure(self, i: int, agent: int) -> AgentMeasurement:
+        last = self._last_meas[agent]
+        f = last.f
+        w, s = self._rotor_hz(i), self._servo_rad(i)
+        yaw = self._platform_pose.yaw if self._platform_pose is not None else None
+        if w is None:
+            self.stale[STALE_NO_MOTOR_DATA] += 1
+        elif s is None:
+            self.stale[STALE_NO_SERVO_FEEDBACK] += 1
+        elif yaw is None:
+            self.stale[STALE_NO_YAW] += 1
+        else:
+            f = forces.turret_force_world(w, s, yaw + self.config.servo.zero_offsets_rad[i],
+                                          self.config.platform.thrust_coefficient)
+        vel = self._contact_velocity(i)
+        if vel is None:
+            self.stale[STALE_NO_VELOCITY] += 1
+            vel = last.vel
+        meas = AgentMeasurement(f, vel)
+        self._last_meas[agent] = meas
+        return meas
+
+    def _contact_velocity(self, i: int) -> Vec2 | None:
+        bodies = self._bodies
+        if bodies is None:
+            return None
+        turret = bodies.turrets[i]
+        if turret is not None:
+            estimate = self.tracker.latest.get(turret)
+            if estimate is not None:
+                return estimate.vx, estimate.vy
+        platform = self.tracker.latest.get(bodies.platform)
+        if platform is None:
+            return None
+        if turret is not None:
+            self.stale[VELOCITY_FROM_PLATFORM] += 1
+        return platform.point_velocity(self.config.platform.turret_offsets_m[i])
+
+    def _platform_estimate(self) -> PlanarVelocity | None:
+        bodies = self._bodies
+        return None if bodies is None else self.tracker.latest.get(bodies.platform)
+
+    def _truth(self) -> dict[str, object] | None:
+        """Mocap-derived state at the smoothed estimate's time (see the module docstring)."""
+        est = self._platform_estimate()
+        bodies = self._bodies
+        if est is None or bodies is None:
+            return None
+        p = self.config.platform
+        c, s = math.cos(est.yaw), math.sin(est.yaw)
+
+        def body_to_world(r: Vec2) -> Vec2:
+            return est.x + c * r[0] - s * r[1], est.y + s * r[0] + c * r[1]
+
+        p_c = body_to_world(p.com_offset_m)
+        v_c = point_velocity(est.vx, est.vy, est.omega, est.yaw, p.com_offset_m)
+        contacts = []
+        for i, turret in enumerate(bodies.turrets):
+            t_est = self.tracker.latest.get(turret) if turret is not None else None
+            contacts.append((t_est.x, t_est.y) if t_est is not None
+                            else body_to_world(p.turret_offsets_m[i]))
+        n = len(contacts)
+        g = (sum(q[0] for q in contacts) / n, sum(q[1] for q in contacts) / n)
+        return {
+            "p_c": [p_c[0], p_c[1]],
+            "theta": math.remainder(est.yaw, 2.0 * math.pi),
+            "v_c": [v_c[0], v_c[1]],
+            "omega": est.omega,
+            "contacts": [[q[0], q[1]] for q in contacts],
+            "m": p.mass_kg,
+            "J": p.inertia_kg_m2,
+            "z_c": [g[0] - p_c[0], g[1] - p_c[1]],
+            "z": [[q[0] - g[0], q[1] - g[1]] for q in contacts],
+        }
+
+    def _status(self, loop_now: float) -> dict[str, object]:
+        rotor = [self._rotor_hz(i) for i in range(len(self.agents))]
+        servo = [self._servo_rad(i) for i in range(len(self.agents))]
+        tracked = self.platform_age_s(loop_now) <= self.config.safety.mocap_timeout_s
+        # a fault ends the run (hardware/process.py): only a stop is one, not "not tracked yet"
+        fault = self._stops[0][1] if self._stops else None
+        esc = self.esc
+        return {
+            "rotor_hz": [w or 0.0 for w in rotor],
+            "servo_rad": [a or 0.0 for a in servo],
+            "battery_v": esc.battery_v if esc is not None else None,
+            "armed": bool(esc is not None and esc.armed),
+            "fault": fault,
+            "rig": RIG_NAME,
+            "phase": esc.phase.value if esc is not None else "closed",
+            "tracked": tracked,
+        }
