@@ -26,6 +26,13 @@ topo_app = typer.Typer(help="Inspect communication topologies.", no_args_is_help
 app.add_typer(topo_app, name="topo")
 
 
+def _register_sweep_commands() -> None:
+    from agents.cli_sweep import report, sweep
+
+    app.command()(sweep)
+    app.command()(report)
+
+
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad input, reported in one line without a traceback."""
     from agents.csvfiles import DataError
@@ -445,6 +452,9 @@ def faults_set(
         time.sleep(0.2)
         pub.close()
     err_console.print(f"fault change published on {faults_key(namespace)}: {spec}")
+
+
+_register_sweep_commands()
 
 
 # -- entry point -----------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 
 from agents.console import UNITS
 from agents.estimator.messages import Estimate
@@ -172,7 +173,7 @@ def _figure(width: float, height: float) -> Figure:
     # Fixed margins: constrained layout would double the time of every figure.
     fig = Figure(figsize=(width, height))
     top = 1.0 - 0.55 / height
-    fig.subplots_adjust(left=0.09, right=0.97, bottom=0.5 / height + 0.02, top=top,
+    fig.subplots_adjust(left=1.0 / width, right=0.97, bottom=0.5 / height + 0.02, top=top,
                         hspace=0.3, wspace=0.25)
     return fig
 
@@ -297,10 +298,9 @@ def _plot_phases(run: RecordedRun, agents: list[int], out_dir: Path) -> tuple[st
                            color=colours[phase])
     ax.set_yticks(range(len(agents)), [f"agent {a}" for a in agents])
     ax.set_xlabel("t (s)")
-    for p in seen:
-        ax.bar(0, 0, color=colours[p], label=p)  # legend entries
-    if seen:
-        ax.legend(fontsize="small", ncol=len(seen), loc="upper left")
+    fig.subplots_adjust(right=0.84)
+    ax.legend(handles=[Patch(color=colours[p], label=p) for p in seen], fontsize="small",
+              loc="upper left", bbox_to_anchor=(1.01, 1.0))
     title = "phase of each agent over time"
     fig.suptitle(title)
     return title, _save(fig, out_dir / "phases.png")
@@ -336,11 +336,10 @@ def _plot_status(run: RecordedRun, out_dir: Path) -> tuple[str, Path]:
                     color=_colour(c), linewidth=1, label=f"{name} {c + 1}")
     axes[2].plot(t, [_nan(m["battery_v"]) for m in msgs], color="C0", linewidth=1,
                  label="battery")
-    armed = axes[2].twinx()
-    armed.step(t, [1 if m["armed"] else 0 for m in msgs], where="post", color="C3",
-               linewidth=1)
-    armed.set_ylim(-0.1, 1.1)
-    armed.set_yticks([0, 1], ["off", "armed"])
+    axes[2].fill_between(t, 0, 1, where=[bool(m["armed"]) for m in msgs], step="post",
+                         transform=axes[2].get_xaxis_transform(), color="C3", alpha=0.15,
+                         label="armed")
+    axes[2].ticklabel_format(axis="y", useOffset=False)
     for ax, label in zip(axes, ("rotor speed (Hz)", "servo angle (rad)", "battery (V)")):
         _finish(ax, label)
     axes[-1].set_xlabel("t (s)")
@@ -381,7 +380,7 @@ def _plot_links(links: Mapping[str, Mapping[str, Any]], out_dir: Path) -> tuple[
         axes[1].bar([v + (i - 1) * 0.27 for v in x], vals, width=0.27, color=_colour(i),
                     label=p)
     _finish(axes[1], "delay (ms)")
-    axes[1].set_xticks(list(x), names, rotation=45)
+    axes[1].set_xticks(list(x), names, rotation=45, ha="right")
     title = "link statistics (directed links, counted at the receiver)"
     fig.suptitle(title)
     return title, _save(fig, out_dir / "links.png")
@@ -421,7 +420,7 @@ def _g(x: Any, digits: int = 4) -> str:
     if isinstance(x, bool) or x is None:
         return "—"
     if isinstance(x, (int, float)):
-        return "∞" if math.isinf(x) else f"{x:.{digits}g}"
+        return "—" if math.isnan(x) else "∞" if math.isinf(x) else f"{x:.{digits}g}"
     if isinstance(x, (list, tuple)) and len(x) == 2:
         return f"({_g(x[0])}, {_g(x[1])})"
     return "—"
@@ -574,6 +573,14 @@ def _summary_report(source: Path, summary: Mapping[str, Any], out_dir: Path) -> 
                        f"After {summary.get('ticks', '?')} ticks:", links, plots, notes)
 
 
+def _final_estimate(msgs: Sequence[Mapping[str, Any]]) -> Mapping[str, Any]:
+    """The last estimate that holds a value: a live agent closes with an all-null report."""
+    for m in reversed(msgs):
+        if any(m[q] is not None for q in (*QUANTITIES, "f_mean", "eta")):
+            return m
+    return msgs[-1]
+
+
 def _recording_report(source: Path, out_dir: Path) -> Path:
     run = read_run(source)
     agents = run.agents
@@ -600,7 +607,7 @@ def _recording_report(source: Path, out_dir: Path) -> Path:
     for pos, a in enumerate(agents):
         msgs = run.estimates.get(a)
         if msgs:
-            last = msgs[-1]
+            last = _final_estimate(msgs)
             last_t = last["t"] if last_t is None else max(last_t, last["t"])
             finals[str(a)] = (estimate_dict(estimate_of(a, last)), _errors(run, a, pos, last))
     notes = [f"{n} recorded message(s) left out: {reason}"

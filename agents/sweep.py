@@ -203,7 +203,8 @@ def _axis(value: Iterable[Any], name: str) -> tuple[Any, ...]:
     for v in items:
         key = json.dumps(v.to_dict() if isinstance(v, GilbertElliott) else v, default=str)
         if key in seen:
-            raise SweepError(f"{name}: {v!r} is given twice")
+            text = _burst_text(v) if isinstance(v, GilbertElliott) else repr(v)
+            raise SweepError(f"{name}: {text} is given twice")
         seen.add(key)
     return items
 
@@ -915,37 +916,35 @@ def plot_sweep(rows: Sequence[Mapping[str, str]], targets: Mapping[str, float], 
 
 def _tolerance_tables(members: Sequence[Mapping[str, str]], targets: Mapping[str, float]
                       ) -> list[str]:
+    """Tolerated loss rate per delay, and tolerated delay per loss rate, per quantity."""
     drops = sorted({as_float(r["drop"]) for r in members})
     delays = sorted({as_float(r["delay_ms"]) for r in members})
-
-    def cell(value: float | None, axis: Sequence[float], fmt: str) -> str:
-        if value is None:
-            return f"none (fails at {fmt.format(axis[0])})"
-        return (f"≥ {fmt.format(value)}" if value == axis[-1] and len(axis) > 1
-                else fmt.format(value))
-
-    lines = ["Tolerated loss rate (largest loss whose median error, and that of every smaller "
-             "loss, is within the target), per delay:", "",
-             "| quantity | target | " + " | ".join(f"delay {d:g} ms" for d in delays) + " |",
-             "|---|---|" + "---|" * len(delays)]
     spreads = {q: grid_spread(members, f"rms_{q}") for q in QUANTITIES}
-    for q in QUANTITIES:
-        cols = []
-        for d in delays:
-            meds = [(p, spreads[q].get((p, d), spread(())).median) for p in drops]
-            cols.append(cell(tolerated(meds, targets[q]), drops, "{:g}"))
-        lines.append(f"| {LABELS[q]} | {targets[q]:g} {UNITS[q]} | " + " | ".join(cols) + " |")
-    lines += ["", "Tolerated delay (largest delay whose median error, and that of every "
-              "smaller delay, is within the target), per loss rate:", "",
-              "| quantity | target | " + " | ".join(f"loss {p:g}" for p in drops) + " |",
-              "|---|---|" + "---|" * len(drops)]
-    for q in QUANTITIES:
-        cols = []
-        for p in drops:
-            meds = [(d, spreads[q].get((p, d), spread(())).median) for d in delays]
-            cols.append(cell(tolerated(meds, targets[q]), delays, "{:g} ms"))
-        lines.append(f"| {LABELS[q]} | {targets[q]:g} {UNITS[q]} | " + " | ".join(cols) + " |")
-    return lines
+    missing = spread(())
+
+    def table(what: str, per: str, xs: Sequence[float], columns: Sequence[float],
+              key: Callable[[float, float], tuple[float, float]], fmt: str,
+              column_fmt: str) -> list[str]:
+        lines = [f"Tolerated {what} (the largest {what} whose median error, and that of every "
+                 f"smaller one, is within the target), per {per}:", "",
+                 "| quantity | target | " + " | ".join(column_fmt.format(c) for c in columns)
+                 + " |", "|---|---|" + "---|" * len(columns)]
+        for q in QUANTITIES:
+            cells = []
+            for c in columns:
+                best = tolerated([(x, spreads[q].get(key(x, c), missing).median) for x in xs],
+                                 targets[q])
+                cells.append(f"none (fails at {fmt.format(xs[0])})" if best is None else
+                             f"≥ {fmt.format(best)}" if best == xs[-1] and len(xs) > 1 else
+                             fmt.format(best))
+            lines.append(f"| {LABELS[q]} | {targets[q]:g} {UNITS[q]} | " + " | ".join(cells)
+                         + " |")
+        return lines
+
+    return [*table("loss rate", "delay", drops, delays, lambda x, c: (x, c), "{:g}",
+                   "delay {:g} ms"), "",
+            *table("delay", "loss rate", delays, drops, lambda x, c: (c, x), "{:g} ms",
+                   "loss {:g}")]
 
 
 def _median_table(members: Sequence[Mapping[str, str]]) -> list[str]:

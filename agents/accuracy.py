@@ -1,0 +1,47 @@
+"""Accuracy of the estimator on simulated loads: the figures the README reports and the tests assert.
+
+A case is a topology, a load ("rospo" or a `LoadParams.random` seed) and a contact-velocity noise;
+its result is the worst agent's error per quantity over the final window — the maximum without
+noise, the RMS with it (the foundation issue's definition).
+"""
+
+from __future__ import annotations
+
+from agents.estimator import preset as get_preset
+from agents.replay import replay
+from agents.scoring import worst
+from agents.simulate import simulate_load
+from hardware.sim.load import LoadParams
+from topologies import load_topology
+
+NOISE_FREE_TARGETS = {"omega": 1e-3, "z": 2e-3, "z_c": 5e-3, "J": 0.01, "m": 0.01, "v_c": 5e-3}
+NOISY_TARGETS = {"omega": 8e-3, "z": 5e-3, "z_c": 0.015, "J": 0.05, "m": 0.05, "v_c": 0.02}
+
+# (topology, load, noise σ m/s): 1.4-9.2 kg, |z_C| up to 19 cm, 3-8 agents.
+CASES: list[tuple[str, str | int, float]] = [
+    ("line4", "rospo", 0.0),
+    ("ring:5", 2, 0.0),
+    ("line:8", 5, 0.0),
+    ("line:5", 10, 0.0),
+    ("line4", "rospo", 0.005),
+    ("line:3", 3, 0.005),
+    ("ring:8", 4, 0.005),
+    ("complete4", 6, 0.005),
+]
+
+
+def case_params(topology: str, load: str | int) -> tuple[object, LoadParams]:
+    topo = load_topology(topology)
+    params = LoadParams.rospo() if load == "rospo" else LoadParams.random(int(load), topo.n)
+    return topo, params
+
+
+def run_case(topology: str, load: str | int, noise: float, preset: str = "default",
+             duration_s: float = 60.0, seed: int = 7) -> dict[str, float]:
+    """Worst agent's error per quantity over the last 5 s."""
+    topo, params = case_params(topology, load)
+    run = simulate_load(params, topo.agents, duration_s=duration_s, rate_hz=500.0,  # type: ignore[attr-defined]
+                        vel_noise_std=noise, seed=seed)
+    result = replay(run.ticks, topo, get_preset(preset), truths=run.truths)  # type: ignore[arg-type]
+    assert result.windows is not None
+    return worst(result.windows.values(), "max" if noise == 0 else "rms")

@@ -1,0 +1,82 @@
+"""The live system's timing on this machine: `agents up` on line4 at 500 Hz with the ideal sim rig.
+
+    python benchmarks/live_latency.py [--duration 60]
+
+Prints per agent: estimates published more than one tick after their measurement (% of ticks),
+measurement→estimate latency p50/p99, CPU as a share of one core; the hardware process's late
+ticks; and how closely the live estimates agree with an offline replay of the recorded
+measurements (same ticks, faults off), and the live errors against truth over the last 5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from agents.recording import read_recording
+from transport.session import free_tcp_port
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--topology", default="line4")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        summary, record, offline = Path(d) / "run.json", Path(d) / "run.mcap", Path(d) / "off.csv"
+        ns = "bench"
+        subprocess.run([sys.executable, "-m", "agents.cli", "up", "--topology", args.topology,
+                        "--duration", f"{args.duration}s", "--summary", str(summary),
+                        "--record", str(record), "--namespace", ns,
+                        "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
+                       check=True, capture_output=True)
+        s = json.loads(summary.read_text())
+        print(f"agents up --topology {args.topology}, {args.duration:g} s at "
+              f"{s['config']['rate_hz']:g} Hz, {s['ticks']} ticks")
+        print("| agent | late ticks | latency p50 ms | latency p99 ms | CPU (% of a core) |")
+        print("|---|---|---|---|---|")
+        for a, e in s["agents"].items():
+            ticks = e.get("ticks") or s["ticks"]
+            lat = e["latency_ms"] or {}
+            print(f"| {a} | {100 * e['late_ticks'] / ticks:.2f} % | {lat.get('p50', 0):.2f} | "
+                  f"{lat.get('p99', 0):.2f} | {100 * (e['cpu_s'] or 0) / args.duration:.1f} % |")
+        rig = s["rig"]
+        print(f"hardware process: {rig['late_ticks']} of {rig['ticks']} ticks late "
+              f"({100 * rig['late_ticks'] / max(rig['ticks'], 1):.2f} %)")
+
+        subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(record), "--topology",
+                        args.topology, "--out", str(offline)], check=True, capture_output=True)
+        off: dict[tuple[int, int], list[str]] = {}
+        for line in offline.read_text().splitlines()[1:]:
+            r = line.split(",")
+            off[(int(r[1]), round(float(r[0]) * 500))] = r
+        diffs = {"omega": [], "z": [], "J": [], "m": []}
+        for topic, _, msg in read_recording(record):
+            if not topic.endswith("/estimate") or msg.get("final") or msg.get("m") is None:
+                continue
+            agent = int(topic.split("/")[-2])
+            r = off.get((agent, msg["k"]))
+            if r is None or not r[8]:
+                continue
+            diffs["omega"].append(abs(msg["omega"] - float(r[2])))
+            diffs["z"].append(math.hypot(msg["z"][0] - float(r[3]), msg["z"][1] - float(r[4])))
+            diffs["J"].append(abs(msg["J"] / float(r[7]) - 1))
+            diffs["m"].append(abs(msg["m"] / float(r[8]) - 1))
+        if diffs["omega"]:
+            print("live vs offline replay of the recording (same ticks, once all stages run): "
+                  f"max |Δω| {max(diffs['omega']):.2e} rad/s, max |Δz_i| "
+                  f"{max(diffs['z']):.2e} m, max ΔJ/J {max(diffs['J']):.2e}, "
+                  f"max Δm/m {max(diffs['m']):.2e} over {len(diffs['omega'])} estimates")
+        errs = {a: e["error"] for a, e in s["agents"].items()}
+        print("live errors against truth at the last tick (worst agent): " + ", ".join(
+            f"{q} {max((v[q] or 0) for v in errs.values() if v):.2e}"
+            for q in ("omega", "z", "z_c", "J", "m", "v_c")))
+
+
+if __name__ == "__main__":
+    main()
