@@ -6,9 +6,17 @@ measurement, and publishes its share and its estimate. Each neighbour's messages
 fault model of link j→i at arrival (DESIGN.md: faults apply at the receiver), judged on rig time so
 that scheduled partitions happen at the same tick as offline.
 
-Tick discipline. Measurement k is stepped with the neighbour shares of ticks ≤ k-1 that have been
-delivered — exactly what the offline replay's in-process network provides — so with faults off a
-live run and the replay of its recorded measurements agree.
+Tick discipline. Measurement k is stepped with the neighbour shares of ticks ≤ k-1 whose delivery
+time on the fault model (rig time: t_send + the link's drawn delay) is ≤ t_k — exactly what the
+offline replay's in-process network delivers. Before stepping, the agent waits (at most
+`wait_s`) until every active neighbour's share of tick k-1 has physically arrived, so the host's
+own scheduling jitter does not masquerade as network delay: with faults off a live run and the
+replay of its recorded measurements agree, and with faults on they see the same deliveries.
+
+One thread. Zenoh's callbacks put every sample into one queue (`transport.bridge.ThreadInbox`)
+and the process's main thread takes them out, steps, and publishes — no event loop: at 1 500
+samples a second an asyncio hand-off (self-pipe write, epoll wake-up, pipe read per sample) cost
+more CPU than the estimator itself.
 
 Edges. A neighbour whose liveliness token disappears (crash) or whose shares stop arriving for
 `silence_s` while measurements keep coming (a frozen process) loses its edge at once; the
@@ -18,12 +26,13 @@ neighbour's token or its next share.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
+import heapq
 import logging
+import os
 import signal
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -31,13 +40,12 @@ from typing import Any
 from agents.estimator import AgentEstimator, preset
 from agents.estimator.messages import Share
 from agents.latency import LatencyHistogram
-from agents.processes import parent_watch
+from agents.processes import PARENT_ENV
 from agents.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
 from topologies import Topology
 from transport import keys
-from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
+from transport.bridge import Publisher, Received, ThreadInbox, declare_alive
 from transport.codec import MessageError, RejectCounter, decode_or_count
-from transport.fault_delivery import DelayedDelivery
 from transport.fault_spec import FaultSpecError, parse_fault_change
 from transport.faults import FaultPlan, LinkModel
 from transport.session import open_session, peer_config
@@ -56,15 +64,17 @@ class AgentOptions:
     zenoh_config: Path | None = None
     plan: FaultPlan = field(default_factory=FaultPlan)
     silence_s: float = 0.08
+    wait_s: float = 0.001
     health_period_s: float = 0.2
 
 
 class AgentNode:
-    """The asyncio side of one agent: everything here runs on the loop thread."""
+    """One agent's inputs, estimator and outputs; everything runs on the consumer thread."""
 
-    def __init__(self, opts: AgentOptions, session: Any, loop: asyncio.AbstractEventLoop) -> None:
+    WATCHDOG_S = 0.01
+
+    def __init__(self, opts: AgentOptions, session: Any) -> None:
         self.opts = opts
-        self.loop = loop
         self.session = session
         self.i = opts.agent
         topo = opts.topology
@@ -73,17 +83,21 @@ class AgentNode:
         self.ts = cfg.ts
         self.estimator = AgentEstimator(self.i, self.neighbours, topo.n, cfg)
         ns = opts.namespace
-        self.share_pub = Publisher(session, keys.share_key(ns, self.i), "share", express=True)
+        # Our own messages, 1 000 a second: receivers validate them, the encoder need not.
+        self.share_pub = Publisher(session, keys.share_key(ns, self.i), "share", validate=False)
         self.estimate_pub = Publisher(session, keys.estimate_key(ns, self.i), "estimate",
-                                      express=True)
+                                      validate=False)
+        self.inbox = ThreadInbox()
         self.rejects = RejectCounter(f"agent {self.i}")
         self.neighbour_rejects = {j: RejectCounter(f"agent {self.i} from {j}")
                                   for j in self.neighbours}
         self.links = {j: LinkModel(opts.plan, j, self.i) for j in self.neighbours}
-        self.delivery = {j: DelayedDelivery(loop, self.links[j], self._delivered)
-                         for j in self.neighbours}
-        self.pending: list[Share] = []
-        self.received = Counter()  # raw arrivals per neighbour
+        self.in_flight: list[tuple[float, int, Share]] = []  # (delivery rig time, seq, share)
+        self._seq = 0
+        self.arrived_k: dict[int, int] = {}  # newest tick physically received per neighbour
+        self.meas_queue: deque[tuple[float, dict[str, Any]]] = deque()
+        self.waits_expired = 0
+        self.received: Counter[int] = Counter()  # raw arrivals per neighbour
         self.last_arrival: dict[int, float] = {}
         self.down: dict[int, str] = {}  # neighbour -> why its edge is dropped
         self.alive: set[int] = set()
@@ -94,38 +108,63 @@ class AgentNode:
         self.last_k: int | None = None
         self.last_meas_at = 0.0
         self.last_health = 0.0
-        self.stopped = asyncio.Event()
+        self.stopped = False
         self.stop_reason = ""
-        self._subs: list[Any] = []
+        self._parent = os.environ.get(PARENT_ENV)
 
     # -- wiring --------------------------------------------------------------------------------
     def start(self) -> None:
-        ns, loop = self.opts.namespace, self.loop
-        self._subs.append(subscribe_to_queue(self.session, keys.meas_key(ns, self.i), loop,
-                                             self._on_meas))
+        ns, inbox, s = self.opts.namespace, self.inbox, self.session
+        inbox.subscribe(s, keys.meas_key(ns, self.i), "meas")
         for j in self.neighbours:
-            self._subs.append(subscribe_to_queue(
-                self.session, keys.share_key(ns, j), loop,
-                lambda r, j=j: self._on_share(j, r)))
-        self._subs.append(subscribe_to_queue(self.session, keys.faults_key(ns), loop,
-                                             self._on_faults))
-        self._subs.append(subscribe_to_queue(self.session, keys.stop_key(ns), loop,
-                                             self._on_stop))
-        self._subs.append(watch_alive(self.session, keys.alive_agents_wildcard(ns), loop,
-                                      self._on_alive))
-        self.token = declare_alive(self.session, keys.alive_agent_key(ns, self.i))
-        self._watchdog = loop.create_task(self._silence_watchdog())
+            inbox.subscribe(s, keys.share_key(ns, j), f"share {j}")
+        inbox.subscribe(s, keys.faults_key(ns), "faults")
+        inbox.subscribe(s, keys.stop_key(ns), "stop")
+        inbox.watch_alive(s, keys.alive_agents_wildcard(ns), "alive")
+        self.token = declare_alive(s, keys.alive_agent_key(ns, self.i))
 
     def close(self) -> None:
-        self._watchdog.cancel()
-        for d in self.delivery.values():
-            d.close()
-        for sub in self._subs:
-            sub.close()
+        self.inbox.close()
         self.share_pub.close()
         self.estimate_pub.close()
         with contextlib.suppress(Exception):
             self.token.undeclare()
+
+    def run(self) -> None:
+        """The consumer loop: samples as they come, timers in between."""
+        next_watch = time.monotonic() + self.WATCHDOG_S
+        next_parent = time.monotonic() + 0.5
+        while not self.stopped:
+            now = time.monotonic()
+            deadline = next_watch
+            if self.meas_queue:
+                deadline = min(deadline, self.meas_queue[0][0] + self.opts.wait_s)
+            item = self.inbox.get(max(deadline - now, 0.0))
+            while item is not None and not self.stopped:
+                self._dispatch(*item)
+                item = self.inbox.get(0)
+            now = time.monotonic()
+            if self.meas_queue:
+                self._try_step()
+            if now >= next_watch:
+                next_watch = now + self.WATCHDOG_S
+                self._silence_watchdog(now)
+            if now >= next_parent:
+                next_parent = now + 0.5
+                if self._parent and os.getppid() != int(self._parent):
+                    self.stop("supervisor gone")
+
+    def _dispatch(self, tag: str, item: Any) -> None:
+        if tag == "meas":
+            self._on_meas(item)
+        elif tag.startswith("share "):
+            self._on_share(int(tag[6:]), item)
+        elif tag == "alive":
+            self._on_alive(*item)
+        elif tag == "faults":
+            self._on_faults(item)
+        elif tag == "stop":
+            self._on_stop(item)
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_meas(self, r: Received) -> None:
@@ -133,14 +172,15 @@ class AgentNode:
         if msg is None:
             return
         k = msg["k"]
-        if self.last_k is not None and k <= self.last_k:
-            self.rejects.add("old measurement", f"k={k} after {self.last_k}")
+        last = self.meas_queue[-1][1]["k"] if self.meas_queue else self.last_k
+        if last is not None and k <= last:
+            self.rejects.add("old measurement", f"k={k} after {last}")
             return
-        if self.last_k is not None and k > self.last_k + 1:
-            self.missed_ticks += k - self.last_k - 1
-        self.last_k = k
-        self.last_meas_at = self.loop.time()
-        self._step(msg)
+        if last is not None and k > last + 1:
+            self.missed_ticks += k - last - 1
+        self.last_meas_at = now = time.monotonic()
+        self.meas_queue.append((now, msg))
+        self._try_step()
 
     def _on_share(self, j: int, r: Received) -> None:
         msg = decode_or_count("share", r.payload, self.neighbour_rejects[j], r.key)
@@ -151,15 +191,35 @@ class AgentNode:
         except (ValueError, TypeError, KeyError) as exc:
             self.neighbour_rejects[j].add("bad share", str(exc))
             return
-        now = self.loop.time()
         self.received[j] += 1
-        self.last_arrival[j] = now
+        self.last_arrival[j] = time.monotonic()
+        if share.k > self.arrived_k.get(j, -1):
+            self.arrived_k[j] = share.k
         if self.down.get(j) == "silent":
             self._restore(j, "its shares arrive again")
-        self.delivery[j].submit(share, now, share.t)
+        # Judged by link j→i on rig time: delivered for the first step whose t_k ≥ t_send + delay.
+        for when in self.links[j].transmit(share.t):
+            heapq.heappush(self.in_flight, (when, self._seq, share))
+            self._seq += 1
+        if self.meas_queue:
+            self._try_step()
 
-    def _delivered(self, share: Share) -> None:
-        self.pending.append(share)
+    def _try_step(self) -> None:
+        """Step queued measurements once their neighbours' previous shares are in (or the wait
+        has expired, or a newer measurement is already queued)."""
+        while self.meas_queue:
+            arrived_at, msg = self.meas_queue[0]
+            k = msg["k"]
+            waiting = len(self.meas_queue) == 1 and any(
+                self.arrived_k.get(j, -1) < k - 1 for j in self.neighbours
+                if j not in self.down and (j in self.arrived_k or j in self.alive))
+            if waiting and time.monotonic() < arrived_at + self.opts.wait_s:
+                return
+            if waiting:
+                self.waits_expired += 1
+            self.meas_queue.popleft()
+            self.last_k = k
+            self._step(msg)
 
     def _on_faults(self, r: Received) -> None:
         msg = decode_or_count("faults", r.payload, self.rejects, r.key)
@@ -182,9 +242,9 @@ class AgentNode:
         self.stop(msg["reason"] if msg else "stop message")
 
     def stop(self, reason: str) -> None:
-        if not self.stopped.is_set():
+        if not self.stopped:
             self.stop_reason = reason
-            self.stopped.set()
+            self.stopped = True
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -201,17 +261,13 @@ class AgentNode:
             self.alive.discard(j)
             self._drop(j, "gone", "its liveliness token disappeared")
 
-    async def _silence_watchdog(self) -> None:
-        period = min(0.01, self.opts.silence_s / 4)
-        while True:
-            await asyncio.sleep(period)
-            now = self.loop.time()
-            if now - self.last_meas_at > self.opts.silence_s:
-                continue  # the rig is not ticking: silence says nothing about the neighbours
-            for j in self.neighbours:
-                seen = self.last_arrival.get(j)
-                if j not in self.down and seen is not None and now - seen > self.opts.silence_s:
-                    self._drop(j, "silent", f"no share for {1e3 * (now - seen):.0f} ms")
+    def _silence_watchdog(self, now: float) -> None:
+        if now - self.last_meas_at > self.opts.silence_s:
+            return  # the rig is not ticking: silence says nothing about the neighbours
+        for j in self.neighbours:
+            seen = self.last_arrival.get(j)
+            if j not in self.down and seen is not None and now - seen > self.opts.silence_s:
+                self._drop(j, "silent", f"no share for {1e3 * (now - seen):.0f} ms")
 
     def _drop(self, j: int, why: str, detail: str) -> None:
         if j in self.down:
@@ -228,12 +284,18 @@ class AgentNode:
     # -- the tick --------------------------------------------------------------------------------
     def _step(self, msg: dict[str, Any]) -> None:
         meas = measurement_from_wire(msg)
-        k = meas.k
-        inbox = [s for s in self.pending if s.k < k]
-        if len(inbox) != len(self.pending):
-            self.pending = [s for s in self.pending if s.k >= k]  # early: wait for the next tick
-        else:
-            self.pending = []
+        k, t = meas.k, meas.t
+        inbox: list[Share] = []
+        later: list[tuple[float, int, Share]] = []
+        heap = self.in_flight
+        while heap and heap[0][0] <= t:
+            entry = heapq.heappop(heap)
+            if entry[2].k < k:
+                inbox.append(entry[2])
+            else:
+                later.append(entry)
+        for entry in later:  # a neighbour already at tick k: its share is for our next step
+            heapq.heappush(heap, entry)
         share, est = self.estimator.step(meas, inbox)
         self._publish(self.share_pub, share_to_wire(share))
         out = estimate_to_wire(est)
@@ -246,7 +308,7 @@ class AgentNode:
             out["late"] = late
             self.late_ticks += late
         self.ticks += 1
-        now = self.loop.time()
+        now = time.monotonic()
         if now - self.last_health >= self.opts.health_period_s:
             self.last_health = now
             out["health"] = self.health()
@@ -267,6 +329,7 @@ class AgentNode:
             links[f"{j}->{self.i}"] = replace(link.stats(), stale=stale[j]).to_dict()
         return {
             "ticks": self.ticks, "late_ticks": self.late_ticks, "missed_ticks": self.missed_ticks,
+            "waits_expired": self.waits_expired,
             "latency_ms": self.latency.to_dict(), "cpu_s": time.process_time(),
             "rejected": self.rejects.total + sum(r.total for r in self.neighbour_rejects.values()),
             "neighbours": {str(j): {"up": j not in self.down, "received": self.received[j],
@@ -277,22 +340,22 @@ class AgentNode:
         }
 
 
-async def run_agent(opts: AgentOptions) -> int:
-    loop = asyncio.get_running_loop()
+def run_agent(opts: AgentOptions) -> int:
     config = peer_config(connect=list(opts.connect) or None, config_file=opts.zenoh_config)
     with open_session(config) as session:
-        node = AgentNode(opts, session, loop)
+        node = AgentNode(opts, session)
+        def on_signal(signum: int, _frame: object) -> None:
+            node.stop(f"signal {signal.Signals(signum).name}")
+
         for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, node.stop, f"signal {sig.name}")
+            signal.signal(sig, on_signal)
         node.start()
-        watch = loop.create_task(parent_watch(lambda: node.stop("supervisor gone")))
         log.info("agent %d up: neighbours %s", opts.agent, list(node.neighbours))
         try:
-            await node.stopped.wait()
+            node.run()
             # A last health report, so the supervisor's summary has the final counts.
             node.estimate_pub.put({**_last_estimate(node), "health": node.health(), "final": True})
         finally:
-            watch.cancel()
             node.close()
     log.info("agent %d stopped: %s", opts.agent, node.stop_reason)
     return 0
@@ -306,4 +369,13 @@ def _last_estimate(node: AgentNode) -> dict[str, Any]:
 
 
 def main(opts: AgentOptions) -> int:
-    return asyncio.run(run_agent(opts))
+    profile_dir = os.environ.get("ROSPO_PROFILE")  # developers: cProfile each agent process
+    if not profile_dir:
+        return run_agent(opts)
+    import cProfile
+
+    profiler = cProfile.Profile(time.thread_time)  # CPU time of the consumer thread
+    try:
+        return profiler.runcall(run_agent, opts)
+    finally:
+        profiler.dump_stats(os.path.join(profile_dir, f"agent-{opts.agent}.prof"))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 BIN_S = 10e-6  # 10 µs resolution
-MAX_BINS = 10_000  # up to 100 ms; slower ones land in the last bin
+MAX_BINS = 5_000  # up to 50 ms; slower ones land in the last bin (the max is kept exactly)
 
 
 class LatencyHistogram:

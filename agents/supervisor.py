@@ -126,6 +126,11 @@ class Supervisor:
                     child.failed = True
                     self.request_stop(f"hardware process failed ({what})")
                 continue
+            if code == 0:
+                # An orderly exit: the agent obeyed a stop message the supervisor has not
+                # processed yet (the rig's "duration reached" races with the exit).
+                self.state.add_stop(name, "stopped")
+                continue
             self.state.add_stop(name, f"exited unexpectedly: {what}")
             if child.restarts < child.max_restarts:
                 child.restarts += 1
@@ -329,8 +334,9 @@ class Supervisor:
         return {"config": self.config_record(), "ticks": ticks, "agents": agents,
                 "links": dict(sorted(links.items())), "stops": st.stops,
                 "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
-                                                    "fault")},
-                "failed": self.failed, "supervisor_rejected": self.rejects.total}
+                                                    "fault", "cpu_s")},
+                "failed": self.failed, "supervisor_rejected": self.rejects.total,
+                "supervisor_cpu_s": time.process_time()}
 
     def _print_end(self) -> None:
         from agents.console import estimates_table

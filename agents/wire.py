@@ -32,32 +32,63 @@ def share_to_wire(s: Share) -> dict[str, Any]:
         "omega": s.omega, "ready": s.ready,
     }
     aux: dict[str, Any] = {f"x{i + 1}": list(x) for i, x in enumerate(cons[1:], start=1)}
+    if cons and len(cons[0]) != 3:
+        aux["x1"] = list(cons[0])  # a wider first stage (e.g. with v_G): whole in aux
     aux.update({k: list(v) for k, v in s.aux.items()})
+    for j, phi in s.flux.items():
+        aux[f"phi{j}"] = list(phi)
+    for j, zphi in s.zflux.items():
+        aux[f"zphi{j}"] = [zphi[0], zphi[1]]
     if aux:
         msg["aux"] = aux
     return msg
 
 
 def share_from_wire(sender: int, msg: Mapping[str, Any]) -> Share:
-    """The inverse of `share_to_wire` (the codec has already validated types)."""
-    aux = dict(msg.get("aux") or {})
+    """The inverse of `share_to_wire`. The codec has validated the types (numbers are finite,
+    vectors have two), so this only reshapes; it runs twice per tick per neighbour pair."""
     stages: list[tuple[float, ...]] = []
-    if msg.get("xf") is not None and msg.get("xeta") is not None:
-        stages.append((float(msg["xf"][0]), float(msg["xf"][1]), float(msg["xeta"])))
-        s = 2
-        while f"x{s}" in aux:
-            value = aux.pop(f"x{s}")
-            if not isinstance(value, list) or len(value) != 3:
-                raise ValueError(f"consensus stage x{s} must be 3 floats")
-            stages.append(tuple(float(x) for x in value))
-            s += 1
-    zij = {}
-    for key, z in (msg.get("zij") or {}).items():
-        zij[int(key)] = _vec(z)
-    return Share(sender=sender, k=msg["k"], t=msg["t"], vel=_vec(msg["vel"]),  # type: ignore[arg-type]
-                 deg=msg["deg"], zij=zij, z=_vec(msg.get("z")), consensus=tuple(stages),
-                 omega=msg.get("omega"), ready=int(msg.get("ready") or 0),
-                 aux={k: tuple(v) if isinstance(v, list) else (v,) for k, v in aux.items()})
+    extra: dict[str, tuple[float, ...]] = {}
+    xf, xeta = msg.get("xf"), msg.get("xeta")
+    aux = msg.get("aux")
+    if xf is not None and xeta is not None:
+        if aux:
+            aux = dict(aux)
+            first = aux.pop("x1", None)
+            stages.append(_stage(first, "x1", None) if first is not None else (xf[0], xf[1], xeta))
+            width = len(stages[0])
+            s = 2
+            while (value := aux.pop(f"x{s}", None)) is not None:
+                stages.append(_stage(value, f"x{s}", width))
+                s += 1
+        else:
+            stages.append((xf[0], xf[1], xeta))
+    flux: dict[int, tuple[float, ...]] = {}
+    zflux: dict[int, tuple[float, float]] = {}
+    if aux:
+        width = len(stages[0]) if stages else 3
+        for key in [key for key in aux if key.startswith("zphi")]:
+            v = aux.pop(key)
+            if not key[4:].isdigit() or not isinstance(v, list) or len(v) != 2:
+                raise ValueError(f"bad centroid flux {key}")
+            zflux[int(key[4:])] = (v[0], v[1])
+        for key in [key for key in aux if key.startswith("phi")]:
+            flat = aux.pop(key)
+            if not key[3:].isdigit() or not isinstance(flat, list) or len(flat) % width:
+                raise ValueError(f"bad consensus flux {key}")
+            flux[int(key[3:])] = tuple(flat)
+        extra = {k: tuple(v) if isinstance(v, list) else (v,) for k, v in aux.items()}
+    zij = {int(key): None if z is None else (z[0], z[1]) for key, z in msg["zij"].items()}
+    z, vel = msg.get("z"), msg["vel"]
+    return Share(sender, msg["k"], msg["t"], (vel[0], vel[1]), msg["deg"], zij,
+                 None if z is None else (z[0], z[1]), tuple(stages), msg.get("omega"),
+                 int(msg.get("ready") or 0), extra, flux, zflux)
+
+
+def _stage(value: Any, name: str, width: int | None) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) < 3 or (width is not None and len(value) != width):
+        raise ValueError(f"consensus stage {name} must be {width or 'at least 3'} numbers")
+    return tuple(value)
 
 
 def estimate_to_wire(e: Estimate) -> dict[str, Any]:

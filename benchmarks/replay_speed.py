@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from agents.estimator import agent as agent_mod
-from agents.estimator import consensus, edge, mass, observer, omega, preset
+from agents.estimator import centroid, consensus, edge, mass, observer, omega, preset
 from agents.replay import replay
 from agents.simulate import simulate_load
 from hardware.sim.load import LoadParams
@@ -29,8 +29,10 @@ STAGES = [
     ("stage 4 edge vector ẑ_ij", edge.EdgeEstimator, "z_at"),
     ("stage 4 antisymmetrisation", agent_mod.AgentEstimator, "_antisymmetric_edge"),
     ("stage 5 centroid", agent_mod, "centroid_step"),
+    ("stage 5 flux balance", centroid.CentroidBalance, "add_flux"),
+    ("stage 5 flux repair", centroid.CentroidBalance, "correction"),
     ("stage 6 ω tracker", omega.RateTracker, "update"),
-    ("stages 7-8 consensus", consensus.CascadedConsensus, "step"),
+    ("stages 7-8 consensus (balanced)", consensus.BalancedCascade, "step"),
     ("stage 9 observer", observer.KalmanCoMObserver, "step"),
     ("stage 10 v_C", agent_mod, "com_velocity"),
     ("stage 11 mass", mass.FilteredMassRegression, "update"),

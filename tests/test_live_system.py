@@ -162,7 +162,7 @@ def test_ctrl_c_stops_everything_and_leaves_a_readable_recording(tmp_path: Path)
     proc, ns, endpoint, _logs = start_up(tmp_path, "--duration", "0", "--record", str(record))
     wait_until_ticking(endpoint, ns)
     time.sleep(2)
-    assert len(children_of(ns)) == 5
+    assert len([p for p in children_of(ns) if p != proc.pid]) == 5  # the rig and 4 agents
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=5)  # the bound: everything gone within 5 s
     assert not children_of(ns)

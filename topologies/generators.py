@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import random
 
 from topologies.graph import Topology, TopologyError
@@ -47,7 +48,7 @@ def random_connected(n: int, p: float, seed: int) -> Topology:
     rng = random.Random(seed)
     order = list(range(1, n + 1))
     rng.shuffle(order)
-    edges = {tuple(sorted(e)) for e in zip(order, order[1:])}
+    edges = {tuple(sorted(e)) for e in itertools.pairwise(order)}
     for i in range(1, n + 1):
         for j in range(i + 1, n + 1):
             if rng.random() < p:

@@ -420,12 +420,13 @@ def validate(kind: str, msg: Any) -> None:
     validator(msg, False)
 
 
-def encode(kind: str, msg: Mapping[str, Any]) -> bytes:
+def encode(kind: str, msg: Mapping[str, Any], *, validate_first: bool = True) -> bytes:
     """Validate ``msg`` as a ``kind`` message and pack it to msgpack bytes.
 
     ``"v": 1`` is added when absent. Raises :class:`MessageError` when the message does not fit
     its schema, cannot be packed, or packs to more than :data:`MAX_PAYLOAD_BYTES` — all bugs of
-    the sender, caught before they reach the network.
+    the sender, caught before they reach the network. ``validate_first=False`` skips the schema
+    check for a hot path whose messages are built by our own code (receivers still validate).
     """
     if not isinstance(msg, Mapping):
         raise MessageError("not a map")
@@ -433,7 +434,8 @@ def encode(kind: str, msg: Mapping[str, Any]) -> bytes:
         msg = {"v": SCHEMA_VERSION, **msg}
     elif not isinstance(msg, dict):
         msg = dict(msg)
-    validate(kind, msg)
+    if validate_first:
+        validate(kind, msg)
     try:
         payload = _packb(msg, use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:

@@ -18,13 +18,17 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from operator import attrgetter
 
-from agents.estimator.centroid import centroid_step
+from agents.estimator.centroid import CentroidBalance, centroid_step
 from agents.estimator.config import EstimatorConfig
-from agents.estimator.consensus import CascadedConsensus, ProportionalIntegralConsensus
+from agents.estimator.consensus import (
+    BalancedCascade,
+    CascadedConsensus,
+    ProportionalIntegralConsensus,
+)
 from agents.estimator.edge import EdgeEstimator
 from agents.estimator.mass import DifferencedMassRegression, FilteredMassRegression
 from agents.estimator.messages import Estimate, Measurement, Share
@@ -38,6 +42,7 @@ log = logging.getLogger(__name__)
 HISTORY_TICKS = 500  # own-velocity / edge-vector history for tick pairing (1 s at 500 Hz)
 _MISSING = object()
 _SHARE_ORDER = attrgetter("sender", "k")
+_ANCHOR_OMEGA_MIN = 0.2  # rad/s: below, z_i from velocities is too noisy to anchor on
 _NO_EDGES: dict[int, Vec2 | None] = {}
 
 
@@ -47,6 +52,12 @@ class AgentEstimator:
     neighbours: ids of its graph neighbours (it may lose and regain them later)
     n_agents:   n, assumed known (f̃ = n f_mean, η̃ = n mean η)
     """
+
+    __slots__ = ("_first_contact", "_hist", "_neighbour_set", "_obs_cache",
+                 "_observer_reported", "_omega_sample_t", "_u_prev",
+                 "centroid_balance", "cfg", "consensus", "counters", "edges", "edges_ready_at",
+                 "i", "k", "mass", "n", "neighbours", "network_ready_at", "observer",
+                 "omega_raw", "omega_tracker", "ready_hops", "t", "views", "z")
 
     def __init__(self, agent_id: int, neighbours: Iterable[int], n_agents: int,
                  config: EstimatorConfig) -> None:
@@ -58,15 +69,17 @@ class AgentEstimator:
         self.edges: dict[int, EdgeEstimator] = {j: EdgeEstimator(config) for j in self.neighbours}
         self.views: dict[int, Share] = {}
         self.counters: dict[int, Counter[str]] = {j: Counter() for j in self.neighbours}
-        self._hist: dict[int, tuple[float, Vec2]] = {}
-        self._zij_hist: dict[int, dict[int, Vec2 | None]] = {}
-        self._hist_order: deque[int] = deque()
+        # Ring of the last HISTORY_TICKS ticks: (k, t, own velocity, own raw edge vectors).
+        self._hist: list[tuple[int, float, Vec2, dict[int, Vec2 | None]] | None] = \
+            [None] * HISTORY_TICKS
         self.k: int | None = None
         self.t: float | None = None
         # ẑ_i; None while a late joiner waits for its edges (it then takes no part in stage 5).
         self.z: Vec2 | None = ZERO
         self._first_contact = True
-        self.consensus: CascadedConsensus | ProportionalIntegralConsensus | None = None
+        self.centroid_balance = CentroidBalance() if config.centroid_balance else None
+        self.consensus: (CascadedConsensus | BalancedCascade | ProportionalIntegralConsensus
+                         | None) = None
         self._u_prev: tuple[float, float, float] | None = None
         self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
         self.omega_raw: float | None = None
@@ -84,6 +97,10 @@ class AgentEstimator:
         if j in self.neighbours:
             self.neighbours.remove(j)
             self._neighbour_set.discard(j)
+            if isinstance(self.consensus, BalancedCascade):
+                self.consensus.reset_edge(j)
+            if self.centroid_balance is not None:
+                self.centroid_balance.reset_edge(j)
             self.views.pop(j, None)
             log.info("agent %d: edge to %d dropped", self.i, j)
 
@@ -92,6 +109,10 @@ class AgentEstimator:
             self.neighbours.append(j)
             self.neighbours.sort()
             self._neighbour_set.add(j)
+            if isinstance(self.consensus, BalancedCascade):
+                self.consensus.reset_edge(j)
+            if self.centroid_balance is not None:
+                self.centroid_balance.reset_edge(j)
             # The edge geometry is rigid: keep what was learnt, restart the fit segment.
             self.edges.setdefault(j, EdgeEstimator(self.cfg))
             self.counters.setdefault(j, Counter())
@@ -112,15 +133,15 @@ class AgentEstimator:
         deg = len(self.neighbours)
         omega_prev = self.omega_tracker.at(t)
         rot_rate = omega_prev if (cfg.rotation_compensation and omega_prev is not None) else 0.0
-        rot_cache: dict[float, tuple[float, float]] = {}
+        # The rigid rotation over one tick, which is the age of nearly everything brought forward.
+        c_dt, s_dt = (math.cos(rot_rate * dt), math.sin(rot_rate * dt)) if rot_rate else (1.0, 0.0)
 
         def rotated(v: Vec2, age: float) -> Vec2:
             """v brought forward by the rigid rotation over `age` seconds."""
-            cs = rot_cache.get(age)
-            if cs is None:
-                a = rot_rate * age
-                cs = rot_cache[age] = (math.cos(a), math.sin(a))
-            c, s = cs
+            if age == dt:
+                c, s = c_dt, s_dt
+            else:
+                c, s = math.cos(rot_rate * age), math.sin(rot_rate * age)
             return (c * v[0] - s * v[1], s * v[0] + c * v[1])
 
         # One pass over the neighbours: stage 4 (raw and antisymmetric edge vectors), the
@@ -128,6 +149,7 @@ class AgentEstimator:
         raw: dict[int, Vec2 | None] = {}
         heard: list[tuple[float, Share]] = []
         terms = []
+        terms_views: list[tuple[float, Vec2, Vec2, Share]] = []
         omegas = []
         sample_t = None
         all_ready = deg > 0
@@ -153,13 +175,40 @@ class AgentEstimator:
             heard.append((w, view))
             e = self._antisymmetric_edge(j, view, e_raw, t)
             if view.z is not None and e is not None:
-                terms.append((w, rotated(view.z, t - view.t) if rot_rate else view.z, e))
-        self._zij_hist[k] = raw
+                zj = rotated(view.z, t - view.t) if rot_rate else view.z
+                terms.append((w, zj, e))
+                terms_views.append((w, zj, e, view))
+        self._hist[k % HISTORY_TICKS] = (k, t, meas.vel, raw)
 
         # Stage 5: centroid, with every state brought to this tick by the rigid rotation.
         if self.z is not None:
             own = rotated(self.z, dt) if rot_rate else self.z
             self.z = centroid_step(own, terms, cfg.centroid_leak)
+            bal = self.centroid_balance
+            if bal is not None:
+                bal.turn(rot_rate * dt)
+                zx, zy = self.z
+                for w, zj, e, view in terms_views:
+                    j = view.sender
+                    bal.add_flux(j, (w * (zj[0] + e[0] - own[0]), w * (zj[1] + e[1] - own[1])), k)
+                    if view.zflux:
+                        repair = bal.correction(j, view.zflux.get(self.i), view.k, rot_rate,
+                                                t - view.t)
+                        if repair is not None:
+                            zx, zy = zx + repair[0], zy + repair[1]
+                self.z = (zx, zy)
+            if cfg.centroid_anchor and self.consensus is not None and \
+                    self.network_ready_at is not None and omega_prev and \
+                    abs(omega_prev) > _ANCHOR_OMEGA_MIN:
+                # v_i - v_G = ω Q z_i for the centroid G of a rigid body: an absolute, noisy z_i
+                # from the consensus estimate of v_G, weighed in lightly. It pins Σ ẑ_i = 0 when
+                # lost or late messages break the iteration's conservation.
+                vg = self.consensus.value
+                dvx, dvy = meas.vel[0] - vg[3], meas.vel[1] - vg[4]
+                eps = cfg.centroid_anchor
+                zx, zy = self.z
+                self.z = ((1.0 - eps) * zx + eps * dvy / omega_prev,
+                          (1.0 - eps) * zy - eps * dvx / omega_prev)
         elif all_ready and terms:
             # A late joiner (restarted while the others ran) starts from a neighbour's state and
             # the edge between them, ẑ_i = ẑ_j + ẑ_ij, instead of 0: Σ ẑ stays ≈ 0.
@@ -179,12 +228,23 @@ class AgentEstimator:
         # Stages 7-8: dynamic average consensus of (f_i, η_i), η_i = ẑ_i⊥ᵀ f_i + τ_i.
         f = meas.f
         r = (f[0], f[1], -z[1] * f[0] + z[0] * f[1] + meas.tau)
+        if cfg.centroid_anchor:
+            r = (*r, meas.vel[0], meas.vel[1])  # v_G = mean v_i for the centroid's anchor
         cons = self.consensus
         if cons is None:
-            cons = self.consensus = (
-                CascadedConsensus(cfg.consensus_order, r) if cfg.consensus == "first-order" else
-                ProportionalIntegralConsensus(r, anchor=cfg.pi_anchor, gain_p=cfg.pi_gain_p,
-                                              gain_i=cfg.pi_gain_i))
+            if cfg.consensus == "first-order":
+                cons = CascadedConsensus(cfg.consensus_order, r)
+            elif cfg.consensus == "balanced":
+                cons = BalancedCascade(cfg.consensus_order, r)
+            else:
+                cons = ProportionalIntegralConsensus(
+                    r, order=cfg.consensus_order, anchor=cfg.pi_anchor, gain_p=cfg.pi_gain_p,
+                    gain_i=cfg.pi_gain_i)
+            self.consensus = cons
+        elif isinstance(cons, BalancedCascade):
+            cons.step(k, r, [(view.sender, w, view.consensus,
+                              view.flux.get(self.i) if view.flux else None, view.k)
+                             for w, view in heard])
         else:
             cons.step(r, [(w, view.consensus) for w, view in heard])
         mean = cons.value
@@ -239,8 +299,21 @@ class AgentEstimator:
         phase = ("complete" if m is not None else "dynamic" if obs is not None
                  else "centroid" if self.edges_ready_at is not None else "kinematic")
         self.k, self.t = k, t
+        zflux: dict[int, Vec2] = {}
+        if self.centroid_balance is not None:
+            for j in self.neighbours:
+                zphi = self.centroid_balance.flux(j, k)
+                if zphi is not None:
+                    zflux[j] = zphi
+        flux = {}
+        if isinstance(cons, BalancedCascade):
+            for j in self.neighbours:
+                phi = cons.flux(j, k)
+                if phi is not None:
+                    flux[j] = phi
         share = Share(sender=self.i, k=k, t=t, vel=meas.vel, deg=deg, zij=raw, z=self.z,
-                      consensus=tuple(cons.x), omega=omega_hat, ready=self.ready_hops)
+                      consensus=tuple(cons.x), omega=omega_hat, ready=self.ready_hops,
+                      flux=flux, zflux=zflux)
         estimate = Estimate(
             agent=self.i, k=k, t=t, omega=omega_hat,
             z=self.z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c, f_mean=f_mean,
@@ -250,19 +323,18 @@ class AgentEstimator:
 
     # -- helpers ---------------------------------------------------------------------------------
     def _remember(self, k: int, t: float, vel: Vec2) -> None:
-        self._hist[k] = (t, vel)
-        order = self._hist_order
-        order.append(k)
-        if len(order) > HISTORY_TICKS:
-            old = order.popleft()
-            self._hist.pop(old, None)
-            self._zij_hist.pop(old, None)
+        # Raw edge vectors are added later in the step, once computed.
+        self._hist[k % HISTORY_TICKS] = (k, t, vel, _NO_EDGES)
+
+    def _past(self, k: int) -> tuple[int, float, Vec2, dict[int, Vec2 | None]] | None:
+        entry = self._hist[k % HISTORY_TICKS]
+        return entry if entry is not None and entry[0] == k else None
 
     def _receive(self, inbox: Sequence[Share]) -> None:
         """Stage 1 for every new neighbour message, in tick order."""
         if len(inbox) > 1:
             inbox = sorted(inbox, key=_SHARE_ORDER)
-        views, hist = self.views, self._hist
+        views, past = self.views, self._past
         for share in inbox:
             j = share.sender
             if j not in self._neighbour_set:
@@ -276,11 +348,11 @@ class AgentEstimator:
                 self._first_contact = False
                 if share.ready > 0 and self.edges_ready_at is None:
                     self.z = None  # the network was running before us
-            mine = hist.get(share.k)
+            mine = past(share.k)
             if mine is None:
                 self.counters[j]["unpaired"] += 1
                 continue
-            t_s, v_i = mine
+            _, t_s, v_i, _ = mine
             vel = share.vel
             self.edges[j].add_sample(t_s, (v_i[0] - vel[0], v_i[1] - vel[1]))
 
@@ -291,7 +363,8 @@ class AgentEstimator:
         theirs = view.zij.get(self.i, _MISSING)
         if theirs is _MISSING:
             return own_now
-        mine = self._zij_hist.get(view.k, _NO_EDGES).get(j)
+        entry = self._past(view.k)
+        mine = entry[3].get(j) if entry is not None else None
         if mine is None and theirs is None:
             return None
         mx, my = mine if mine is not None else ZERO

@@ -52,6 +52,15 @@ class EstimatorConfig:
       centroid_leak      per-tick shrink of the centroid state, bounding the drift of Σ ẑ_i that
                          rotation by slightly different ω̂_i introduces; biases ẑ_i by about
                          leak/(1 - λ₂(W)) relative. 0 disables.
+      centroid_anchor    weight ε per tick of an absolute ẑ_i = -Q (v_i - v̂_G)/ω̂ (rigid body; v̂_G from
+                         the consensus, which then also averages the contact velocities), blended
+                         into the centroid state. Lost or late messages break the iteration's
+                         Σ ẑ_i = 0 and the common mode drifts; the anchor pulls it back with time
+                         constant Ts/ε at the cost of ~σ_v/ω·√(ε/2) of noise. 0 = the thesis's
+                         centroid alone. Only as robust as v̂_G: use with consensus "pi".
+      centroid_balance   share each edge's cumulative centroid flux and repair the mismatch between
+                         its two ends (centroid.py), keeping Σ ẑ_i = 0 under lost and late messages
+                         as "balanced" consensus does for stages 7-8. No effect on an ideal network.
       centroid_settle_s  time after the agent's edges are ready before ẑ_i is used downstream.
 
     Stage 6: angular rate
@@ -91,11 +100,15 @@ class EstimatorConfig:
 
     Stages 7-8: consensus (`consensus`)
       "first-order"  Zhu & Martínez's dynamic average consensus (thesis §5).
+      "balanced"     the cascade above, made conservative under lost and late messages: each
+                     edge's cumulative flux is shared and half the mismatch between its two
+                     ends is removed at each end (consensus.py). Identical to "first-order" on an
+                     ideal network.
       "pi"           Freeman et al.'s proportional-integral estimator with input feed-forward
                      (consensus.py): a lost message leaves a transient instead of a permanent
                      offset; slower to settle disagreements. For experiments under loss.
       pi_anchor, pi_gain_p, pi_gain_i  its ρ (per tick), κ_P and κ_I.
-      consensus_order  stages in cascade (1 = the thesis; "first-order" only). Each stage divides
+      consensus_order  stages in cascade (1 = the thesis). Each stage divides
                      the tracking error of a changing average by roughly (1 - λ₂(W))/(ω Ts), at the
                      price of one more value per message; 2 brings f̃ and η̃ from ~1 % to ~0.01 %
                      on line4.
@@ -120,6 +133,8 @@ class EstimatorConfig:
 
     rotation_compensation: bool = True
     centroid_leak: float = 0.0
+    centroid_anchor: float = 0.0
+    centroid_balance: bool = True
     centroid_settle_s: float = 1.0
 
     omega_filter_hz: float = 5.0
@@ -131,7 +146,7 @@ class EstimatorConfig:
     obs_meas_std: float = 0.01
     obs_omega_q: float = 1e-5
     obs_param_memory_s: float = 0.0
-    obs_period_s: float = 0.02
+    obs_period_s: float = 0.04
     j_init: float = 1.0
     observer_min_s: float = 3.0
     observer_report_std: float = 0.02
@@ -144,7 +159,7 @@ class EstimatorConfig:
     mass_period_s: float = 0.02
     mass_min_s: float = 3.0
 
-    consensus: str = "first-order"
+    consensus: str = "balanced"
     consensus_order: int = 2
     pi_anchor: float = 0.02
     pi_gain_p: float = 1.0
@@ -157,7 +172,7 @@ class EstimatorConfig:
             "observer": ("kalman", "thesis"),
             "mass_method": ("filtered", "differenced"),
             "mass_friction": ("none", "viscous", "coulomb"),
-            "consensus": ("first-order", "pi"),
+            "consensus": ("first-order", "balanced", "pi"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -185,7 +200,9 @@ THESIS = EstimatorConfig(
     observer="thesis",
     mass_method="differenced",
     mass_friction="viscous",
+    consensus="first-order",
     consensus_order=1,
+    centroid_balance=False,
 )
 
 PRESETS: dict[str, EstimatorConfig] = {"default": DEFAULT, "thesis": THESIS}

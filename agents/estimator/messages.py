@@ -37,6 +37,10 @@ class Share:
     ready: readiness hop count h_i = 0 until the sender's edges are ready, then
            1 + min_j h_j (capped at n): h_i ≥ r means every agent within r-1 hops is ready, so
            h_i = n says the whole graph has learnt its geometry and downstream stages can start
+    flux:  consensus "balanced": its cumulative consensus flux Φ_(sender, j) toward each
+           neighbour j as of tick k, stages flattened (aux["phi<j>"]); on balancing ticks only
+    zflux: with `centroid_balance`: its cumulative centroid flux Φ_(sender, j) toward each
+           neighbour (aux["zphi<j>"])
     aux:   states of robust consensus variants (name -> floats)
     """
 
@@ -51,6 +55,8 @@ class Share:
     omega: float | None = None
     ready: int = 0
     aux: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    flux: dict[int, tuple[float, ...]] = field(default_factory=dict)
+    zflux: dict[int, Vec2] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
