@@ -2,9 +2,11 @@
 
 It subscribes only to its own measurement key and its neighbours' share keys (neighbour-only
 communication is enforced here: Zenoh's gossip makes the transport a full mesh), steps once per
-measurement, and publishes its share and its estimate. Each neighbour's messages pass through the
-fault model of link j→i at arrival (DESIGN.md: faults apply at the receiver), judged on rig time so
-that scheduled partitions happen at the same tick as offline.
+measurement, and publishes its share (every tick) and its estimate (every `estimate_every`-th
+tick: 100 Hz by default, what a table, a plot or a recording needs; every tick with 1). Each
+neighbour's messages pass through the fault model of link j→i at arrival (DESIGN.md: faults
+apply at the receiver), judged on rig time so that scheduled partitions happen at the same tick
+as offline.
 
 Tick discipline. Measurement k is stepped with the neighbour shares of ticks ≤ k-1 whose delivery
 time on the fault model (rig time: t_send + the link's drawn delay) is ≤ t_k — exactly what the
@@ -65,6 +67,7 @@ class AgentOptions:
     plan: FaultPlan = field(default_factory=FaultPlan)
     silence_s: float = 0.08
     wait_s: float = 0.001
+    estimate_every: int = 5
     health_period_s: float = 0.2
 
 
@@ -298,18 +301,24 @@ class AgentNode:
             heapq.heappush(heap, entry)
         share, est = self.estimator.step(meas, inbox)
         self._publish(self.share_pub, share_to_wire(share))
-        out = estimate_to_wire(est)
+        # Latency: from the rig's publication of the measurement to ours of the share, every
+        # tick (the estimate goes out with it, or on every `estimate_every`-th tick).
         wall = msg.get("wall")
+        lat = None
         if wall is not None:
             lat = time.time() - wall
             self.latency.add(lat)
-            out["lat_ms"] = lat * 1e3
-            late = lat > self.ts
-            out["late"] = late
-            self.late_ticks += late
+            self.late_ticks += lat > self.ts
         self.ticks += 1
         now = time.monotonic()
-        if now - self.last_health >= self.opts.health_period_s:
+        health = now - self.last_health >= self.opts.health_period_s
+        if not health and k % self.opts.estimate_every:
+            return
+        out = estimate_to_wire(est)
+        if lat is not None:
+            out["lat_ms"] = lat * 1e3
+            out["late"] = lat > self.ts
+        if health:
             self.last_health = now
             out["health"] = self.health()
         self._publish(self.estimate_pub, out)

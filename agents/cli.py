@@ -355,6 +355,8 @@ def agent(
     connect: ConnectOpt = None,
     silence: Annotated[str, typer.Option("--silence", help="Drop a neighbour's edge after this "
                                          "long without its messages.")] = "80ms",
+    estimate_every: Annotated[int, typer.Option("--estimate-every", help="Publish the estimate "
+                                                "every N ticks (shares go every tick).")] = 5,
 ) -> None:
     """One agent process (what `agents up` starts; run it by hand for multi-host set-ups)."""
     from agents.agent_process import AgentOptions
@@ -370,7 +372,7 @@ def agent(
     code = agent_main(AgentOptions(
         agent=i, topology=topo, estimator=estimator, rate_hz=rate, namespace=namespace,
         connect=tuple(connect or ()), zenoh_config=zenoh_config, plan=plan,
-        silence_s=opt.duration(silence, "--silence")))
+        silence_s=opt.duration(silence, "--silence"), estimate_every=max(1, estimate_every)))
     raise typer.Exit(code)
 
 

@@ -3,7 +3,7 @@
 Children are started in their own session (Ctrl-C in the terminal reaches only the supervisor,
 which then stops them in order) with `subprocess` and no `preexec_fn`, so the fork is the C-level
 fork+exec that is safe after Zenoh's threads exist. A child learns its supervisor's pid from
-ROSPO_PARENT_PID and exits on its own if the supervisor disappears (see `parent_watch`).
+ROSPO_PARENT_PID and stops on its own when it finds itself reparented (the supervisor died).
 """
 
 from __future__ import annotations
@@ -110,16 +110,3 @@ async def stop_all(children: Sequence[ManagedProcess], *, grace_s: float = 3.0,
 def cli_argv(*args: str) -> list[str]:
     """`agents <args>` run with this interpreter (works from a checkout and an install)."""
     return [sys.executable, "-m", "agents.cli", *args]
-
-
-async def parent_watch(on_gone: object, interval_s: float = 0.5) -> None:
-    """In a child: call `on_gone()` once when the supervisor of ROSPO_PARENT_PID is gone."""
-    parent = os.environ.get(PARENT_ENV)
-    if not parent:
-        return
-    pid = int(parent)
-    while True:
-        await asyncio.sleep(interval_s)
-        if os.getppid() != pid:  # reparented: the supervisor has died
-            on_gone()  # type: ignore[operator]
-            return

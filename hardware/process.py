@@ -39,6 +39,7 @@ import importlib
 import inspect
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -504,12 +505,27 @@ async def run_hardware(opts: HardwareOptions) -> int:
     with session:
         run = _Run(opts, session, backend)
         installed = _install_signals(loop, run)
+        orphan_watch = loop.create_task(_watch_parent(run))
         try:
             return await _run_phases(run)
         finally:
+            orphan_watch.cancel()
             for sig in installed:
                 loop.remove_signal_handler(sig)
             run.close()
+
+
+async def _watch_parent(run: _Run) -> None:
+    """Under `agents up` (ROSPO_PARENT_PID set): stop the rig if the supervisor dies, so no
+    orphan keeps the motors or the simulation running."""
+    parent = os.environ.get("ROSPO_PARENT_PID")
+    if not parent:
+        return
+    while True:
+        await asyncio.sleep(0.5)
+        if os.getppid() != int(parent):
+            run.request_stop("supervisor gone")
+            return
 
 
 async def _run_phases(run: _Run) -> int:

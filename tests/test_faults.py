@@ -7,14 +7,12 @@ the outcome is also reproducible.
 
 from __future__ import annotations
 
-import asyncio
 import hashlib
 import json
 import math
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 from statistics import NormalDist
 
@@ -26,7 +24,6 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib
 
-from transport.fault_delivery import DelayedDelivery
 from transport.fault_spec import (
     FaultSpecError,
     fault_change_from_cli,
@@ -634,77 +631,3 @@ def test_fast_path_after_faulty_period_keeps_order() -> None:
     assert link.transmit(1.0) == [pytest.approx(1.04)]
     assert link.transmit(2.0) == [2.0]
     assert link.stats().reordered == 0
-
-
-# --- the live delayed delivery ---------------------------------------------------------------
-
-
-async def test_delayed_delivery_ideal_link_in_order_at_once() -> None:
-    loop = asyncio.get_running_loop()
-    got: list[int] = []
-    dd = DelayedDelivery(loop, model(LinkFaults()), got.append)
-    for i in range(100):
-        dd.submit(i, loop.time())
-    assert got == list(range(100))  # synchronously, inside submit
-    assert dd.pending == 0
-
-
-async def test_delayed_delivery_delays_in_order() -> None:
-    loop = asyncio.get_running_loop()
-    link = model(LinkFaults(delay=0.004, jitter=0.003, distribution="normal"))
-    got: list[tuple[int, float]] = []
-    done = asyncio.Event()
-
-    def on_message(i: int) -> None:
-        got.append((i, loop.time()))
-        if i == 49:
-            done.set()
-
-    dd = DelayedDelivery(loop, link, on_message)
-    sent = {}
-    for i in range(50):
-        sent[i] = loop.time()
-        dd.submit(i, sent[i])
-        await asyncio.sleep(0)
-    await asyncio.wait_for(done.wait(), timeout=10)
-    assert [i for i, _ in got] == list(range(50))
-    assert all(t >= sent[i] for i, t in got)
-    assert link.stats().delivered == 50
-
-
-async def test_delayed_delivery_due_message_waits_for_overdue_ones() -> None:
-    loop = asyncio.get_running_loop()
-    got: list[int] = []
-    dd = DelayedDelivery(loop, model(LinkFaults(delay=0.002)), got.append)
-    dd.submit(0, loop.time())
-    time.sleep(0.01)  # block the loop: message 0 is now overdue but its timer has not run
-    dd.submit(1, loop.time() - 0.002)  # due now: must not overtake message 0
-    assert got == []
-
-    async def both() -> None:
-        while len(got) < 2:
-            await asyncio.sleep(0.001)
-
-    await asyncio.wait_for(both(), timeout=10)
-    assert got == [0, 1]
-
-
-async def test_delayed_delivery_drop_all_and_callback_errors() -> None:
-    loop = asyncio.get_running_loop()
-    got: list[int] = []
-    link = model(LinkFaults(drop=1.0))
-    dd = DelayedDelivery(loop, link, got.append)
-    for i in range(20):
-        dd.submit(i, loop.time())
-    assert got == [] and dd.pending == 0
-    assert link.stats().dropped == 20
-
-    def fragile(i: int) -> None:
-        if i == 1:
-            raise RuntimeError("bad message")
-        got.append(i)
-
-    dd = DelayedDelivery(loop, model(LinkFaults()), fragile)
-    for i in range(3):
-        dd.submit(i, loop.time())
-    assert got == [0, 2] and dd.callback_errors == 1

@@ -103,7 +103,7 @@ def test_up_end_to_end_and_replay_of_the_recording(tmp_path: Path) -> None:
     rows = [line.split(",") for line in est.read_text().splitlines()[1:]]
     offline = {round(float(r[0]) * 500): r for r in rows if r[1] == "2" and r[2]}
     common = sorted(set(live) & set(offline))
-    assert len(common) > 2000
+    assert len(common) > 500  # estimates go out at 100 Hz
     worst = max(abs(live[k]["omega"] - float(offline[k][2])) for k in common[-500:])
     assert worst < 1e-3  # with faults off, live and offline agree (README: the measured figure)
 
@@ -169,3 +169,37 @@ def test_ctrl_c_stops_everything_and_leaves_a_readable_recording(tmp_path: Path)
     messages = list(read_recording(record))
     assert len(messages) > 1000
     assert any(topic.endswith("/ctl/stop") for topic, _, _ in messages)
+
+
+def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_path: Path) -> None:
+    summary, record = tmp_path / "run.json", tmp_path / "run.mcap"
+    proc, ns, endpoint, _ = start_up(tmp_path, "--duration", "8s", "--summary", str(summary),
+                                     "--record", str(record), "--drop", "0.2", "--delay", "6ms",
+                                     "--jitter", "2ms", "--seed", "5")
+    wait_until_ticking(endpoint, ns)
+    time.sleep(1.0)
+    changed = subprocess.run(
+        [sys.executable, "-m", "agents.cli", "faults", "set", "--link", "3->4", "--drop", "1",
+         "--namespace", ns, "--connect", endpoint], capture_output=True, text=True, timeout=60)
+    assert changed.returncode == 0, changed.stderr
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err[-3000:]
+    live = json.loads(summary.read_text())["links"]
+    assert live["3->4"]["dropped"] > live["4->3"]["dropped"] + 500  # cut from ~t=2 s on
+    assert any(topic.endswith("/ctl/faults") for topic, _, _ in read_recording(record))
+
+    # The same faults offline on the recorded measurements: the same realised statistics on the
+    # links the live change did not touch (same seed, same messages, judged on rig time).
+    offline_summary = tmp_path / "offline.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "agents.cli", "replay", str(record), "--drop", "0.2", "--delay",
+         "6ms", "--jitter", "2ms", "--seed", "5", "--summary", str(offline_summary)],
+        capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    offline = json.loads(offline_summary.read_text())["links"]
+    for link in ("1->2", "2->1", "2->3", "3->2", "4->3"):
+        for field in ("sent", "dropped"):
+            assert abs(live[link][field] - offline[link][field]) <= 3, (link, field, live[link],
+                                                                         offline[link])
+        assert live[link]["delay_ms"]["p50"] == pytest.approx(offline[link]["delay_ms"]["p50"],
+                                                             rel=0.02)

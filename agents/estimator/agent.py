@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable, Sequence
 from operator import attrgetter
 
@@ -54,7 +54,7 @@ class AgentEstimator:
     """
 
     __slots__ = ("_first_contact", "_hist", "_neighbour_set", "_obs_cache",
-                 "_observer_reported", "_omega_sample_t", "_u_prev",
+                 "_obs_queue", "_obs_time", "_observer_reported", "_omega_sample_t", "_u_prev",
                  "centroid_balance", "cfg", "consensus", "counters", "edges", "edges_ready_at",
                  "i", "k", "mass", "n", "neighbours", "network_ready_at", "observer",
                  "omega_raw", "omega_tracker", "ready_hops", "t", "views", "z")
@@ -81,6 +81,8 @@ class AgentEstimator:
         self.consensus: (CascadedConsensus | BalancedCascade | ProportionalIntegralConsensus
                          | None) = None
         self._u_prev: tuple[float, float, float] | None = None
+        self._obs_queue: deque[tuple[float, float, tuple[float, float, float], float]] = deque()
+        self._obs_time = 0.0
         self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
         self.omega_raw: float | None = None
         self._omega_sample_t: float | None = None
@@ -266,10 +268,14 @@ class AgentEstimator:
         # Stage 9: observer of z_C and J.
         if centroid_ok and self.observer is None and omega_hat is not None:
             self.observer = self._new_observer(omega_hat)
+            self._obs_time = self.t if self.t is not None else t
         obs = self.observer
         if obs is not None and omega_hat is not None:
-            if self._u_prev is not None:
-                obs.step(self.omega_raw if new_omega else None, omega_hat, self._u_prev, dt)
+            if self._u_prev is not None and self.t is not None:
+                # The interval [t_(k-1), t_k] with the inputs held over it; the observer runs
+                # at the time of its ω measurements (on a late network: behind the tick).
+                self._obs_queue.append((self.t, dt, self._u_prev, omega_hat))
+            self._advance_observer(obs, new_omega, sample_t)
             if not self._observer_reported and obs.elapsed >= cfg.observer_min_s and \
                     obs.inertia_rel_std < cfg.observer_report_std:
                 self._observer_reported = True
@@ -279,9 +285,11 @@ class AgentEstimator:
             if self._obs_cache[0] != obs.elapsed:  # the observer moves once per block
                 self._obs_cache = (obs.elapsed, obs.z_c, obs.inertia)
             _, z_c, J = self._obs_cache
-            # z_C turns with the body: bring the block's estimate to this tick.
-            if z_c is not None and obs.pending_s and omega_hat is not None:
-                z_c = rotate(z_c, omega_hat * obs.pending_s)
+            # z_C turns with the body: bring the observer's estimate (of the instant it has
+            # reached) to this tick.
+            behind = t - self._obs_time + obs.pending_s
+            if z_c is not None and behind and omega_hat is not None:
+                z_c = rotate(z_c, omega_hat * behind)
 
         # Stage 10: v_C.
         v_c = com_velocity(meas.vel, omega_hat, z, z_c) \
@@ -322,6 +330,28 @@ class AgentEstimator:
         return share, estimate
 
     # -- helpers ---------------------------------------------------------------------------------
+    def _advance_observer(self, obs: KalmanCoMObserver | ThesisCoMObserver, new_omega: bool,
+                          sample_t: float | None) -> None:
+        """Stage 9 on the measurements' clock: run the queued intervals up to the one that
+        starts at the new ω sample's time, which gets the measurement. On an ideal network
+        that is the interval just queued; with late messages the observer lags (its inputs are
+        then the ones of the measured instant, not the newest), and without any ω for a
+        second it runs on without measurements."""
+        queue = self._obs_queue
+        if new_omega and sample_t is not None:
+            while queue and queue[0][0] < sample_t:
+                t0, dt0, u0, rot0 = queue.popleft()
+                obs.step(None, rot0, u0, dt0)
+                self._obs_time = t0 + dt0
+            if queue and queue[0][0] == sample_t:
+                t0, dt0, u0, rot0 = queue.popleft()
+                obs.step(self.omega_raw, rot0, u0, dt0)
+                self._obs_time = t0 + dt0
+        while len(queue) > HISTORY_TICKS:
+            t0, dt0, u0, rot0 = queue.popleft()
+            obs.step(None, rot0, u0, dt0)
+            self._obs_time = t0 + dt0
+
     def _remember(self, k: int, t: float, vel: Vec2) -> None:
         # Raw edge vectors are added later in the step, once computed.
         self._hist[k % HISTORY_TICKS] = (k, t, vel, _NO_EDGES)
