@@ -39,7 +39,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from agents.estimator import AgentEstimator, preset
+from agents.estimator import AgentEstimator, EstimatorConfig, preset
 from agents.estimator.messages import Share
 from agents.latency import LatencyHistogram
 from agents.processes import PARENT_ENV
@@ -60,6 +60,7 @@ class AgentOptions:
     agent: int
     topology: Topology
     estimator: str = "default"
+    config: EstimatorConfig | None = None  # overrides `estimator` (e.g. a --consensus choice)
     rate_hz: float = 500.0
     namespace: str = "rospo"
     connect: tuple[str, ...] = ()
@@ -82,7 +83,7 @@ class AgentNode:
         self.i = opts.agent
         topo = opts.topology
         self.neighbours = topo.neighbours(self.i)
-        cfg = preset(opts.estimator).with_rate(opts.rate_hz)
+        cfg = opts.config or preset(opts.estimator).with_rate(opts.rate_hz)
         self.ts = cfg.ts
         self.estimator = AgentEstimator(self.i, self.neighbours, topo.n, cfg)
         ns = opts.namespace

@@ -148,6 +148,7 @@ def replay(
     noise: Annotated[float, typer.Option("--noise", help="With --generate: velocity noise σ, "
                                          "m/s.")] = 0.0,
     estimator: opt.EstimatorOpt = "default",
+    consensus: opt.ConsensusOpt = None,
     rate: opt.RateOpt = 500.0,
     seed: opt.SeedOpt = 1,
     faults: opt.FaultsFileOpt = None,
@@ -173,7 +174,7 @@ def replay(
     from agents.summary import agent_entry, write_summary
 
     topo = opt.topology(topology)
-    cfg = opt.estimator_config(estimator, rate)
+    cfg = opt.estimator_config(estimator, rate, consensus)
     plan = opt.fault_plan(topo, seed, faults, delay=delay, jitter=jitter,
                           distribution=distribution, drop=drop, burst=burst,
                           duplicate=duplicate, reorder=reorder)
@@ -227,7 +228,7 @@ def replay(
         write_summary(summary, {
             "config": {"topology": topo.name, "graph": topo.to_dict(), "rate_hz": rate,
                        "seed": seed, "faults": plan.to_dict(), "rig": "replay",
-                       "estimator": estimator, "input": source},
+                       "estimator": estimator, "consensus": cfg.consensus, "input": source},
             "ticks": result.ticks, "agents": agents_out,
             "links": {name: s.to_dict() for name, s in result.links.items()},
             "stops": [{"t": result.duration_s, "process": "replay", "reason": "end of input"}]})
@@ -283,6 +284,7 @@ def up(
                                          "on-failure (at most 3 restarts per agent).")]
     = "on-failure",
     estimator: opt.EstimatorOpt = "default",
+    consensus: opt.ConsensusOpt = None,
     faults: opt.FaultsFileOpt = None,
     delay: opt.DelayOpt = None,
     jitter: opt.JitterOpt = None,
@@ -311,7 +313,7 @@ def up(
     from transport.keys import validate_namespace
 
     topo = opt.topology(topology)
-    opt.estimator_config(estimator, rate)
+    opt.estimator_config(estimator, rate, consensus)
     if restart not in ("never", "on-failure"):
         raise ValueError(f"--restart must be 'never' or 'on-failure', got {restart!r}")
     if rig not in ("sim", "rospo"):
@@ -327,7 +329,8 @@ def up(
     seconds = None if duration.strip() in ("0", "0s") else opt.duration(duration)
     code = run_up(UpOptions(
         topology_spec=topology, topology=topo, plan=plan,
-        fault_args=_fault_args(faults, reorder=reorder, **flags), rig=rig, sim_profile=sim,
+        fault_args=_fault_args(faults, reorder=reorder, **flags)
+        + (["--consensus", consensus] if consensus else []), rig=rig, sim_profile=sim,
         rig_config=rig_config, arm=arm, duration_s=seconds, rate_hz=rate, seed=seed,
         restart=restart, estimator=estimator, record=record, summary=summary, control=control,
         namespace=namespace, zenoh_config=zenoh_config, connect=tuple(connect or ()),
@@ -340,6 +343,7 @@ def agent(
     i: Annotated[int, typer.Argument(help="This agent's id in the topology.")],
     topology: opt.TopologyOpt = "line4",
     estimator: opt.EstimatorOpt = "default",
+    consensus: opt.ConsensusOpt = None,
     rate: opt.RateOpt = 500.0,
     seed: opt.SeedOpt = 1,
     faults: opt.FaultsFileOpt = None,
@@ -365,12 +369,12 @@ def agent(
     topo = opt.topology(topology)
     if i not in topo.agents:
         raise ValueError(f"agent {i} is not in topology {topo.name} (agents {list(topo.agents)})")
-    opt.estimator_config(estimator, rate)
+    cfg = opt.estimator_config(estimator, rate, consensus)
     plan = opt.fault_plan(topo, seed, faults, delay=delay, jitter=jitter,
                           distribution=distribution, drop=drop, burst=burst,
                           duplicate=duplicate, reorder=reorder)
     code = agent_main(AgentOptions(
-        agent=i, topology=topo, estimator=estimator, rate_hz=rate, namespace=namespace,
+        agent=i, topology=topo, estimator=estimator, config=cfg, rate_hz=rate, namespace=namespace,
         connect=tuple(connect or ()), zenoh_config=zenoh_config, plan=plan,
         silence_s=opt.duration(silence, "--silence"), estimate_every=max(1, estimate_every)))
     raise typer.Exit(code)

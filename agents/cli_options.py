@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -19,6 +20,10 @@ TopologyOpt = Annotated[str, typer.Option(
 EstimatorOpt = Annotated[str, typer.Option(
     "--estimator", help="Estimator preset: 'default' (accurate) or 'thesis' (the thesis's own "
     "choices, for comparison).")]
+ConsensusOpt = Annotated[str | None, typer.Option(
+    "--consensus", help="Stages 5, 7-8 under network faults: 'balanced' (the default preset: "
+    "edge fluxes balanced, robust to loss), 'first-order' (Zhu & Martínez as in the thesis, "
+    "no balancing) or 'pi' (Freeman et al.'s proportional-integral estimator).")]
 SeedOpt = Annotated[int, typer.Option("--seed", help="Seed of every random process (faults, "
                                       "simulated noise): same seed, same run.")]
 RateOpt = Annotated[float, typer.Option("--rate", help="Tick rate in Hz (500 = Ts of 2 ms).")]
@@ -39,10 +44,15 @@ def topology(spec: str) -> Topology:
     return load_topology(spec)
 
 
-def estimator_config(name: str, rate_hz: float) -> EstimatorConfig:
+def estimator_config(name: str, rate_hz: float, consensus: str | None = None) -> EstimatorConfig:
     if rate_hz <= 0:
         raise ValueError(f"--rate must be positive, got {rate_hz}")
-    return preset(name).with_rate(rate_hz)
+    cfg = preset(name).with_rate(rate_hz)
+    if consensus is not None:
+        if consensus not in ("balanced", "first-order", "pi"):
+            raise ValueError(f"--consensus must be balanced, first-order or pi, got {consensus!r}")
+        cfg = replace(cfg, consensus=consensus, centroid_balance=consensus == "balanced")
+    return cfg
 
 
 def fault_plan(topo: Topology, seed: int, faults_file: Path | None, *, delay: str | None,

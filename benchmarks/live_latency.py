@@ -2,10 +2,13 @@
 
     python benchmarks/live_latency.py [--duration 60]
 
-Prints per agent: estimates published more than one tick after their measurement (% of ticks),
-measurement→estimate latency p50/p99, CPU as a share of one core; the hardware process's late
-ticks; and how closely the live estimates agree with an offline replay of the recorded
-measurements (same ticks, faults off), and the live errors against truth over the last 5 s.
+Two runs. The first, as `agents up` runs by default (no recording), gives the timing: per agent
+the ticks whose share and estimate went out more than one tick after the measurement was
+published, the measurement→publication latency p50/p99, and CPU as a share of one core; the
+hardware process's late ticks. The second records (`--record`, every message of the run to MCAP
+in the supervisor, which costs CPU on a 2-core machine) and compares the live estimates with an
+offline replay of the recorded measurements (same ticks, faults off), and reports the live errors
+against truth at the last tick.
 """
 
 from __future__ import annotations
@@ -30,14 +33,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         summary, record, offline = Path(d) / "run.json", Path(d) / "run.mcap", Path(d) / "off.csv"
         ns = "bench"
-        subprocess.run([sys.executable, "-m", "agents.cli", "up", "--topology", args.topology,
-                        "--duration", f"{args.duration}s", "--summary", str(summary),
-                        "--record", str(record), "--namespace", ns,
-                        "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
-                       check=True, capture_output=True)
+        base = [sys.executable, "-m", "agents.cli", "up", "--topology", args.topology,
+                "--duration", f"{args.duration}s", "--summary", str(summary), "--namespace", ns]
+        subprocess.run([*base, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], check=True,
+                       capture_output=True)
         s = json.loads(summary.read_text())
         print(f"agents up --topology {args.topology}, {args.duration:g} s at "
-              f"{s['config']['rate_hz']:g} Hz, {s['ticks']} ticks")
+              f"{s['config']['rate_hz']:g} Hz, {s['ticks']} ticks (no recording)")
         print("| agent | late ticks | latency p50 ms | latency p99 ms | CPU (% of a core) |")
         print("|---|---|---|---|---|")
         for a, e in s["agents"].items():
@@ -47,8 +49,17 @@ def main() -> None:
                   f"{lat.get('p99', 0):.2f} | {100 * (e['cpu_s'] or 0) / args.duration:.1f} % |")
         rig = s["rig"]
         print(f"hardware process: {rig['late_ticks']} of {rig['ticks']} ticks late "
-              f"({100 * rig['late_ticks'] / max(rig['ticks'], 1):.2f} %)")
+              f"({100 * rig['late_ticks'] / max(rig['ticks'], 1):.2f} %), CPU "
+              f"{100 * (rig.get('cpu_s') or 0) / args.duration:.1f} %; supervisor CPU "
+              f"{100 * s.get('supervisor_cpu_s', 0) / args.duration:.1f} %")
 
+        subprocess.run([*base, "--record", str(record), "--listen",
+                        f"tcp/127.0.0.1:{free_tcp_port()}"], check=True, capture_output=True)
+        s = json.loads(summary.read_text())
+        late = [100 * e["late_ticks"] / (e.get("ticks") or s["ticks"]) for e in s["agents"].values()]
+        p99 = [(e["latency_ms"] or {}).get("p99") or 0 for e in s["agents"].values()]
+        print(f"\nwith --record: late ticks {max(late):.2f} % (worst agent), latency p99 "
+              f"{max(p99):.2f} ms, supervisor CPU {100 * s.get('supervisor_cpu_s', 0) / args.duration:.1f} %")
         subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(record), "--topology",
                         args.topology, "--out", str(offline)], check=True, capture_output=True)
         off: dict[tuple[int, int], list[str]] = {}
