@@ -2,7 +2,7 @@
 
 Runs :class:`~hardware.rospo.rig.RospoRig` armed, in closed loop (fresh commands every tick, each
 turret pushing along its neutral direction), ticked like the hardware process does it
-(``hardware.process.DeadlineTicker``: absolute deadlines, a thread waking the loop), for
+(``hardware.ticker.PeriodicThread``: absolute deadlines, a thread waking the loop), for
 ``--seconds``, and prints:
 
 * the ESC driver's command periods (its own 1 kHz metronome): count, rate, late (> 1.5 ms after
@@ -30,11 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from hardware.process import DeadlineTicker
 from hardware.rospo.config import RigConfig, load_rig_config
 from hardware.rospo.emulated_rig import start_emulated_rig
 from hardware.rospo.esc import TickStats
 from hardware.rospo.rig import RospoRig
+from hardware.ticker import PeriodicThread
 
 ROOT = Path(__file__).resolve().parents[1]
 EMULATED_TOML = ROOT / "deploy" / "rig" / "emulated.toml"
@@ -77,7 +77,7 @@ async def measure(config: RigConfig, seconds: float, rate_hz: float, thrust_n: f
         stale0 = sum(rig.stale.values())
 
         t0 = time.monotonic() + period
-        ticker = DeadlineTicker(period, t0, lambda: loop.call_soon_threadsafe(wake.set),
+        ticker = PeriodicThread(period, t0, lambda: loop.call_soon_threadsafe(wake.set),
                                 lead_s=min(2e-4, period / 10))
         ticker.start()
         n = round(seconds * rate_hz)

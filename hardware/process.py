@@ -12,7 +12,7 @@ process's CPU time). In closed loop
 
 Timing — absolute deadlines ``T0 + k / rate_hz`` on ``time.monotonic()``, so the rig clock never
 drifts from the wall clock. ``asyncio.sleep`` alone wakes up to ~1 ms late (epoll rounds its
-timeout up to whole milliseconds), so a small thread (:class:`DeadlineTicker`) sleeps with
+timeout up to whole milliseconds), so a small thread (:class:`hardware.ticker.PeriodicThread`) sleeps with
 µs resolution until just before each deadline and wakes the loop with ``call_soon_threadsafe``;
 everything else runs on the loop. A tick whose messages leave more than half a period after its
 deadline is counted late; a loop that fell behind catches up tick by tick (k stays consecutive).
@@ -42,7 +42,6 @@ import math
 import os
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,6 +51,7 @@ from typing import Any
 import zenoh
 
 from hardware.backend import RigBackend, RigTick
+from hardware.ticker import PeriodicThread
 from transport import codec, keys
 from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
 from transport.session import TransportError, open_session, peer_config
@@ -139,47 +139,6 @@ def _is_number(x: object) -> bool:
 
 
 # --- timing ---------------------------------------------------------------------------------------
-
-
-class DeadlineTicker:
-    """A thread that calls ``wake()`` shortly before every deadline ``t0 + j·period_s``
-    (``time.monotonic()``), ``lead_s`` early. After a stall it skips to the next future deadline:
-    the loop catches up on the ticks itself, one wake-up is enough."""
-
-    def __init__(self, period_s: float, t0: float, wake: Callable[[], None], *,
-                 lead_s: float = 0.0, name: str = "hardware-ticker") -> None:
-        self._period = period_s
-        self._t0 = t0
-        self._wake = wake
-        self._lead = lead_s
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout=1.0)
-
-    def _run(self) -> None:
-        j = 0
-        monotonic = time.monotonic
-        while True:
-            target = self._t0 + j * self._period - self._lead
-            remaining = target - monotonic()
-            while remaining > 0:
-                if self._stop.wait(remaining):
-                    return
-                remaining = target - monotonic()
-            if self._stop.is_set():
-                return
-            try:
-                self._wake()
-            except RuntimeError:  # the loop is closed
-                return
-            j = max(j + 1, math.floor((monotonic() + self._lead - self._t0) / self._period) + 1)
 
 
 @dataclass
@@ -367,7 +326,8 @@ class _Run:
         period = self.period
         lead = min(2e-4, period / 10.0)
         t0 = time.monotonic() + period
-        ticker = DeadlineTicker(period, t0, self._wake_from_thread, lead_s=lead)
+        ticker = PeriodicThread(period, t0, self._wake_from_thread, lead_s=lead,
+                                name="hardware-ticker")
         ticker.start()
         k = 0
         try:

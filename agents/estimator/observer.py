@@ -32,7 +32,30 @@ from agents.estimator.planar import Vec2
 _X4_MIN = 1e-3  # 1/J floor: keeps the recovery finite (J ≤ 1000 kg·m²)
 
 
-class KalmanCoMObserver:
+class _Recovery:
+    """J = 1/x̂4 and z_C = (ξ̂1, ξ̂2)/x̂4, shared by both observers (the corrected recovery)."""
+
+    @property
+    def inv_inertia(self) -> float:
+        raise NotImplementedError
+
+    def _xi12(self) -> Vec2:
+        raise NotImplementedError
+
+    @property
+    def inertia(self) -> float:
+        """Ĵ = 1/x̂4 (kg·m²)."""
+        return 1.0 / self.inv_inertia
+
+    @property
+    def z_c(self) -> Vec2:
+        """ẑ_C = (ξ̂1, ξ̂2)/x̂4 (m)."""
+        a, b = self._xi12()
+        c = self.inv_inertia
+        return (a / c, b / c)
+
+
+class KalmanCoMObserver(_Recovery):
     """Kalman-gain version of eq. 5.10. Units: ξ1,2 in 1/(kg·m), ξ3 rad/s, ξ4 1/(kg·m²)."""
 
     def __init__(self, *, omega0: float, j_init: float, meas_std: float, omega_q: float,
@@ -150,16 +173,8 @@ class KalmanCoMObserver:
     def inv_inertia(self) -> float:
         return max(self.x[3], _X4_MIN)
 
-    @property
-    def inertia(self) -> float:
-        """Ĵ = 1/x̂4 (kg·m²)."""
-        return 1.0 / self.inv_inertia
-
-    @property
-    def z_c(self) -> Vec2:
-        """ẑ_C = (ξ̂1, ξ̂2)/x̂4 (m)."""
-        c = self.inv_inertia
-        return (self.x[0] / c, self.x[1] / c)
+    def _xi12(self) -> Vec2:
+        return (self.x[0], self.x[1])
 
     @property
     def inertia_rel_std(self) -> float:
@@ -172,7 +187,7 @@ class KalmanCoMObserver:
         return self.x[4] * self.inertia if self.n == 5 else None
 
 
-class ThesisCoMObserver:
+class ThesisCoMObserver(_Recovery):
     """Eq. 5.10 with fixed gains k_e (`ke`) and k (`k`), backward Euler (thesis Fig. 5.13 set-up)."""
 
     def __init__(self, *, omega0: float, j_init: float, ke: float, k: float) -> None:
@@ -211,14 +226,8 @@ class ThesisCoMObserver:
     def inv_inertia(self) -> float:
         return max(self.k * self.xi[3], _X4_MIN)
 
-    @property
-    def inertia(self) -> float:
-        return 1.0 / self.inv_inertia
-
-    @property
-    def z_c(self) -> Vec2:
-        c = self.inv_inertia
-        return (self.xi[0] / c, self.xi[1] / c)
+    def _xi12(self) -> Vec2:
+        return (self.xi[0], self.xi[1])
 
     @property
     def inertia_rel_std(self) -> float:

@@ -34,6 +34,7 @@ import serial
 
 from hardware.rospo import esc_protocol as ep
 from hardware.rospo import tk3
+from hardware.ticker import PeriodicThread
 
 log = logging.getLogger(__name__)
 
@@ -226,47 +227,30 @@ class SerialLink:
 
 
 class Metronome:
-    """A thread that schedules ``callback`` on ``loop`` every ``period_s`` (absolute schedule).
-
-    A tick still waiting on a busy loop is not queued twice: the loop sees one late tick
-    rather than a burst.
-    """
+    """Schedules ``callback`` on ``loop`` every ``period_s`` from a `PeriodicThread`; a tick still
+    waiting on a busy loop is not queued twice (the loop sees one late tick, not a burst)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, period_s: float,
                  callback: Callable[[], None], name: str = "metronome") -> None:
         self._loop = loop
-        self._period = period_s
         self._callback = callback
-        self._stop = threading.Event()
         self._pending = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread = PeriodicThread(period_s, time.monotonic(), self._schedule, name=name)
 
     def start(self) -> None:
         self._thread.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive() and self._thread is not threading.current_thread():
-            self._thread.join(timeout=1.0)
+        self._thread.stop()
+
+    def _schedule(self) -> None:  # on the ticker thread
+        if not self._pending.is_set():
+            self._pending.set()
+            self._loop.call_soon_threadsafe(self._fire)
 
     def _fire(self) -> None:
         self._pending.clear()
         self._callback()
-
-    def _run(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            if not self._pending.is_set():
-                self._pending.set()
-                try:
-                    self._loop.call_soon_threadsafe(self._fire)
-                except RuntimeError:  # the loop is closed
-                    return
-            next_t += self._period
-            now = time.monotonic()
-            if next_t < now - 5 * self._period:
-                next_t = now  # after a long stall, restart the schedule instead of bursting
-            self._stop.wait(max(0.0, next_t - now))
 
 
 class EscDriver:
