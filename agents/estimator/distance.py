@@ -115,6 +115,8 @@ class ArcLengthFit:
         seg.csp += ds * (p - seg.mp)
         seg.cpp += dp * (p - seg.mp)
         self.samples += 1
+        if self.ready and self.samples & 7:
+            return  # converged: |d| moves by parts per million; refresh it every 8th sample
         css = self._css + seg.css
         if css <= 0.0 or self._dof + seg.n < 3:
             return

@@ -112,7 +112,13 @@ class EdgeEstimator:
         else:
             predicted = self._phi_hat + (turn * ds / abs_d if turn != 0 and abs_d else dphi)
             self._phi_hat = predicted + self._direction_gain(dt) * (sample.phi - predicted)
-        self._publish()
+        if turn != 0 and abs_d is not None:
+            # _publish(), inlined on the hot path
+            self.d = -turn * abs_d
+            self.turn_rate = turn * speed / abs_d
+            self.ready = distance.ready
+        else:
+            self._publish()
         if abs_d is not None and turn != 0:
             # Stage 6 term: ω_ij = (Q ẑ_ij)ᵀ ż_ij / ‖ẑ_ij‖² = (Q ŷ)ᵀ ż / d, d = -turn·|d|.
             c, s = math.cos(self._phi_hat), math.sin(self._phi_hat)

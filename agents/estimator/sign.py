@@ -55,11 +55,13 @@ class TurnRateSign:
         self._warm += dt
         if self._warm < 2.0 * self.tau_s:
             return self.sign
+        sign = self.sign
+        if sign != 0 and rate * sign > 0.0:
+            return sign  # turning the way we think: nothing to decide
         # 5·√2·σ_φ/τ with σ_φ² = var(second difference)/6.
         threshold = 2.886751345948129 * math.sqrt(self._d2_var) / self.tau_s
         if threshold < self.rate_min:
             threshold = self.rate_min
-        sign = self.sign
         if (sign == 0 and abs(rate) > threshold) or rate * sign < -threshold:
             self.flipped = sign != 0
             self.sign = 1 if rate > 0 else -1
