@@ -14,6 +14,8 @@ from agents.estimator.messages import Estimate
 from agents.scoring import QUANTITIES, ErrorWindow
 
 err_console = Console(stderr=True)
+if not err_console.is_terminal:
+    err_console = Console(stderr=True, width=120)  # logs and CI: no terminal to size from
 
 UNITS = {"omega": "rad/s", "z": "m", "z_c": "m", "J": "rel", "m": "rel", "v_c": "m/s"}
 
@@ -42,8 +44,11 @@ def _vec(v: tuple[float, float] | None) -> str:
 
 
 def estimates_table(final: Mapping[int, Estimate], windows: Mapping[int, ErrorWindow] | None,
-                    window_s: float, title: str) -> Table:
-    """Each agent's final estimates and, with truth, its errors over the last window."""
+                    window_s: float, title: str,
+                    last_errors: Mapping[int, Mapping[str, float | None] | None] | None = None
+                    ) -> Table:
+    """Each agent's final estimates and, with truth, its errors over the last window (replay) or
+    at the last tick (a live run)."""
     table = Table(title=title, title_justify="left")
     for col in ("agent", "phase", "ω rad/s", "ẑ_i m", "ẑ_C m", "J kg·m²", "m kg", "v_C m/s"):
         table.add_column(col, justify="right")
@@ -57,4 +62,11 @@ def estimates_table(final: Mapping[int, Estimate], windows: Mapping[int, ErrorWi
             table.add_row(f"{i} err", f"RMS {window_s:g}s", *(_fmt(rms[q], 2) for q in QUANTITIES))
         table.caption = ("errors: RMS over the final window; ω, ẑ_i, ẑ_C, v_C absolute (SI), "
                          "J and m relative; n/a = not estimated in the window")
+    elif last_errors:
+        table.add_section()
+        for i, err in sorted(last_errors.items()):
+            if err:
+                table.add_row(f"{i} err", "last tick", *(_fmt(err.get(q), 2) for q in QUANTITIES))
+        table.caption = ("errors against truth at the last tick: ω, ẑ_i, ẑ_C, v_C absolute (SI), "
+                         "J and m relative")
     return table

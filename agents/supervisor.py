@@ -343,7 +343,8 @@ class Supervisor:
 
         final = {a: v.estimate for a, v in self.state.views.items() if v.estimate is not None}
         if final:
-            err_console.print(estimates_table(final, None, 0, "final estimates"))
+            errors = {a: self.state.errors_finite(a) for a in final}
+            err_console.print(estimates_table(final, None, 0, "final estimates", errors))
         lines = [f"stopped: {self.stop_reason}"]
         if self.failed:
             lines.append("failed: " + "; ".join(self.failed))
