@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,6 +18,7 @@ from agents.wire import estimate_from_wire
 from hardware.sim.load import Truth
 
 TRUTH_HISTORY = 2000  # ticks of truth kept for pairing (4 s at 500 Hz)
+FINAL_WINDOW_S = 5.0  # the summary's `error_max_last_5s`: the issues' "over its last 5 s"
 
 
 def truth_from_wire(msg: dict[str, Any]) -> Truth:
@@ -44,7 +45,27 @@ class AgentView:
     count: int = 0
     rate_hz: float = 0.0
     lat_ms: float | None = None
+    recent: deque[tuple[float, dict[str, float | None]]] = field(default_factory=deque)
     _rate_mark: tuple[float, int] = (0.0, 0)
+
+    def add_errors(self, t: float, errors: dict[str, float | None]) -> None:
+        """Keep the errors of the last FINAL_WINDOW_S seconds of rig time."""
+        self.errors = errors
+        self.recent.append((t, errors))
+        while self.recent and self.recent[0][0] < t - FINAL_WINDOW_S:
+            self.recent.popleft()
+
+    def peak_errors(self) -> dict[str, float | None] | None:
+        """Worst error per quantity over the last FINAL_WINDOW_S s; None where the quantity
+        was not estimated (or not finite) at some tick of the window — unbounded."""
+        if not self.recent:
+            return None
+        out: dict[str, float | None] = {}
+        for q in self.recent[-1][1]:
+            values = [e[q] for _, e in self.recent]
+            finite = [v for v in values if v is not None and math.isfinite(v)]
+            out[q] = max(finite) if finite and len(finite) == len(values) else None
+        return out
 
 
 class RunState:
@@ -81,7 +102,7 @@ class RunState:
         view.lat_ms = msg.get("lat_ms")
         truth = self.truths.get(est.k)
         if truth is not None and len(truth.z) == len(self.agents):
-            view.errors = estimate_errors(est, truth, self.index[agent])
+            view.add_errors(truth.t, estimate_errors(est, truth, self.index[agent]))
 
     def on_status(self, msg: dict[str, Any]) -> None:
         self.status = msg

@@ -327,14 +327,15 @@ class Supervisor:
                 latency_ms=h.get("latency_ms"), cpu_s=h.get("cpu_s"),
                 restarts=child.restarts if child else 0, rejected=h.get("rejected", 0),
                 ticks=h.get("ticks"), missed_ticks=h.get("missed_ticks"),
-                neighbours=h.get("neighbours"))
+                neighbours=h.get("neighbours"), error_max_last_5s=view.peak_errors())
             links.update(h.get("links", {}))
             ticks = max(ticks, view.estimate.k + 1)
         status = dict(st.status)
         return {"config": self.config_record(), "ticks": ticks, "agents": agents,
                 "links": dict(sorted(links.items())), "stops": st.stops,
                 "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
-                                                    "fault", "cpu_s")},
+                                                    "fault", "cpu_s", "esc_commands")
+                        if k in status or k != "esc_commands"},
                 "failed": self.failed, "supervisor_rejected": self.rejects.total,
                 "supervisor_cpu_s": time.process_time()}
 

@@ -169,6 +169,33 @@ class PlanarVelocity:
         return point_velocity(self.vx, self.vy, self.omega, self.yaw, offset)
 
 
+def predict_rigid(platform: PlanarVelocity, point: PlanarVelocity | None, t: float
+                  ) -> tuple[tuple[float, float], tuple[float, float], float]:
+    """Position (m), velocity (m/s) and the platform's yaw (rad) at time ``t`` (s, the frames'
+    time base) of ``point``, a body rigidly attached to ``platform`` (the platform's own origin
+    when None), from their line fits.
+
+    A fit describes the body ``lag_s`` (~33 ms) before its newest frame; on a platform turning
+    at 2 rad/s that is 4° of rotation, so forces rotated by a lagging yaw and contact velocities
+    that lag their forces bias the estimator. Rigid motion carries the fits forward: the
+    platform's origin at its constant velocity, the point's offset from it (and the offset's
+    velocity ω Q r) turned by ω (t - t_fit)."""
+    d = t - platform.t
+    turn = platform.omega * d
+    c, s = math.cos(turn), math.sin(turn)
+    ox, oy = platform.x + platform.vx * d, platform.y + platform.vy * d
+    yaw = platform.yaw + turn
+    if point is None:
+        return (ox, oy), (platform.vx, platform.vy), yaw
+    # the point's fit may refer to another instant (fewer frames in its window)
+    shift = platform.t - point.t
+    rx = point.x + point.vx * shift - platform.x
+    ry = point.y + point.vy * shift - platform.y
+    wx, wy = point.vx - platform.vx, point.vy - platform.vy
+    return ((ox + c * rx - s * ry, oy + s * rx + c * ry),
+            (platform.vx + c * wx - s * wy, platform.vy + s * wx + c * wy), yaw)
+
+
 class LineFitDifferentiator:
     """Least-squares-line differentiator of one body's planar pose over its last ``window``
     samples (times need not be uniform). Call :meth:`reset` on any discontinuity."""

@@ -81,6 +81,11 @@ def test_up_end_to_end_and_replay_of_the_recording(tmp_path: Path) -> None:
     assert any(stop["reason"] == "duration reached" for stop in s["stops"])
     for a, entry in s["agents"].items():
         assert entry["error"]["omega"] < 0.01, (a, entry["error"])
+        peak = entry["error_max_last_5s"]  # the last tick is inside the window
+        # None: not estimated at every tick of the window (J and m start late in a 10 s run)
+        assert all(peak[q] is None or peak[q] >= v
+                   for q, v in entry["error"].items() if v is not None), peak
+        assert peak["omega"] < 0.01, (a, peak)
         assert entry["restarts"] == 0 and entry["latency_ms"]["p99"] is not None
     assert set(s["links"]) == {"1->2", "2->1", "2->3", "3->2", "3->4", "4->3"}
     assert all(link["sent"] > 4000 for link in s["links"].values())

@@ -19,6 +19,7 @@ from hardware.pose_velocity import (
     floor_position,
     planar_pose,
     point_velocity,
+    predict_rigid,
     yaw_from_quaternion,
 )
 from hardware.rospo.emulated_motive import z_up_to_y_up
@@ -379,3 +380,41 @@ def test_stationary_capture_speed_distribution() -> None:
     assert np.percentile(smoothed, 95) < 0.5e-3
     assert max(smoothed) < max(raw) / 4
     assert np.median(omega) < np.median(raw_omega) / 6
+
+
+def test_predict_rigid_carries_lagging_fits_to_the_present():
+    """A platform turning at 2 rad/s while drifting, and a turret 0.4 m out on it: the line fits
+    lag their newest frame by ~33 ms; the prediction at a later tick matches the exact motion
+    far better than the fits themselves."""
+    omega, v, r = 2.0, (0.15, -0.05), (0.3, 0.25)
+
+    def pose(t: float, offset=(0.0, 0.0)) -> PlanarPose:
+        yaw = 0.3 + omega * t
+        c, s = math.cos(yaw), math.sin(yaw)
+        return PlanarPose(x=0.1 + v[0] * t + c * offset[0] - s * offset[1],
+                          y=-0.2 + v[1] * t + s * offset[0] + c * offset[1], yaw=yaw)
+
+    def exact(t: float):
+        yaw = 0.3 + omega * t
+        p = pose(t, r)
+        vel = point_velocity(v[0], v[1], omega, yaw, r)
+        return (p.x, p.y), vel, yaw
+
+    body, turret = LineFitDifferentiator(), LineFitDifferentiator()
+    for k in range(40):
+        t = k / RATE_HZ
+        fb, ft = body.update(t, pose(t)), turret.update(t, pose(t, r))
+    tick = t + 0.012  # a measurement tick after the newest frame
+    (x, y), (vx, vy), yaw = predict_rigid(fb, ft, tick)
+    (ex, ey), (evx, evy), eyaw = exact(tick)
+    assert yaw == pytest.approx(eyaw, abs=1e-9)
+    assert math.hypot(x - ex, y - ey) < 2e-3
+    assert math.hypot(vx - evx, vy - evy) < 5e-3
+    stale = math.hypot(ft.vx - evx, ft.vy - evy)
+    assert stale > 0.05  # what the lagging fit alone would have published
+    assert math.hypot(vx - evx, vy - evy) < stale / 10
+    # without a point: the platform's origin
+    (ox, oy), (ovx, ovy), _ = predict_rigid(fb, None, tick)
+    origin = pose(tick)
+    assert math.hypot(ox - origin.x, oy - origin.y) < 1e-9
+    assert (ovx, ovy) == pytest.approx(v, abs=1e-9)

@@ -383,8 +383,8 @@ async def test_the_backend_starts_and_stops_its_own_emulated_rig() -> None:
     async with rig:
         assert rig.config.esc.port.startswith("/dev/")
         assert not rig.config.needs_emulated_devices()
-        tick = await Ticker(rig).run(lambda: None, lambda tick: tick.truth is not None)
-        assert tick.status["tracked"]
+        tick = await Ticker(rig).run(lambda: None, lambda tick: tick.status["tracked"])
+        assert tick.truth is not None
         emulated = rig.emulated
         assert emulated is not None and not emulated.closed
     assert emulated.closed  # the backend closed what it started

@@ -447,13 +447,15 @@ def _baud_constant(baud: int) -> int:
     return value
 
 
-def run_on_pty(model: DeviceModel, baud: int | None = None, tick_s: float = 0.0005,
+def run_on_pty(model: DeviceModel, baud: int | None = None, tick_s: float = 0.002,
                seed: int = 0) -> PtyServer:
     """Serve ``model`` on a new pseudo-terminal from a daemon thread; returns the server.
 
     ``server.path`` is the slave (``/dev/pts/N``) to open with pyserial. With ``baud``, the
     device only understands the port when it is set to that speed; otherwise both directions
-    carry noise that never contains ``'^'``.
+    carry noise that never contains ``'^'``. ``tick_s``: the longest the thread sleeps with
+    nothing to read, so the model's own streams (motor data at 100 Hz, feedback at 50 Hz) keep
+    their rate within it; host bytes wake it at once.
     """
     master, slave = os.openpty()
     tty.setraw(slave)  # no echo or line editing before the host configures the port
@@ -466,37 +468,44 @@ def run_on_pty(model: DeviceModel, baud: int | None = None, tick_s: float = 0.00
     def noise(n: int) -> bytes:
         return bytes(rng.choice(_NOISE_BYTES) for _ in range(n))
 
+    def line_ok() -> bool:
+        return wanted is None or termios.tcgetattr(master)[5] == wanted
+
     def serve() -> None:
         pending = bytearray()
         while not server._stop.is_set():
             try:
                 readable, _, _ = select.select([master], [master] if pending else [], [], tick_s)
                 now = time.monotonic()
-                line_ok = wanted is None or termios.tcgetattr(master)[5] == wanted
                 data = os.read(master, 65536) if readable else b""
+                # the host's line speed is read only when bytes flow: a syscall on every
+                # wake-up was a quarter of the hardware process's time
+                ok = line_ok() if data else True
             except BlockingIOError:
-                data = b""
+                data, ok = b"", True
             except OSError:
                 if not server._stop.is_set():
                     log.debug("pty %s closed", server.path)
                 return
             with server.lock:
                 if data:
-                    if not line_ok:
+                    if not ok:
                         server.noise_bytes += len(data)
                         data = noise(len(data))
                     model.receive(data, now)
                 out = model.poll(now)
-            if out:
-                pending += out if line_ok else noise(len(out))
-            if pending:
-                try:
+            try:
+                if out:
+                    pending += out if (ok if data else line_ok()) else noise(len(out))
+                if pending:
                     n = os.write(master, pending)
                     del pending[:n]
-                except BlockingIOError:
-                    pass
-                except OSError:
-                    return
+            except BlockingIOError:
+                pass
+            except OSError:
+                if not server._stop.is_set():
+                    log.debug("pty %s closed", server.path)
+                return
 
     server._thread = threading.Thread(target=serve, name=f"pty-{server.path}", daemon=True)
     server._thread.start()

@@ -13,10 +13,13 @@ It drives three links on the hardware process's event loop — the ESC link
 * **velocity** of agent i's contact point: turret i's rigid body through
   :class:`~hardware.pose_velocity.PlanarVelocityTracker` (the smoothing of the simulated rig);
   without a turret body (``turrets = []``) or while it is untracked, the platform body's velocity
-  at the turret's configured offset;
-* **truth**: the platform state from mocap (smoothed pose and rates, the CoM at ``com_offset_m``,
-  contacts from the turret bodies), mass and inertia from the configuration; None while the
-  platform is untracked;
+  at the turret's configured offset. The line fits describe the bodies ~33 ms before their newest
+  frame; :func:`~hardware.pose_velocity.predict_rigid` carries them, and the yaw ψ used for the
+  forces, to the tick (frame time + Motive's reported latency + time since the frame arrived),
+  so forces and velocities refer to the same instant;
+* **truth**: against an emulated rig, the emulated platform's own physics; on the real rig the
+  mocap-derived state (predicted pose and rates, the CoM at ``com_offset_m``, contacts from the
+  turret bodies), mass and inertia from the configuration; None while the platform is untracked;
 * **status**: rotor_hz, servo_rad, battery_v, armed, fault, rig = "rospo" (+ phase, tracked).
 
 Commands (closed loop, agent id -> world force in N) become rotor speeds and servo angles through
@@ -26,13 +29,15 @@ process keeps them (``hardware/process.py``: one new tuple per received command 
 entry that is the *same object* as at the previous tick is nothing new from that agent, a new
 object (even with an equal value) is a new command, a missing entry keeps the previous one.
 
-Open loop (``commands`` None) the rig excites the platform itself, as the simulated rig does: the
-desired motion of :class:`~hardware.sim.excitation.ExcitationProfile` (ω of constant sign, a
-Lissajous CoM velocity; its clock starts with the first armed tick) tracked with feedback on the
-*mocap-derived* state, ``F = m (v̇_d + k_v (v_d - v_C))``, ``τ = J (ω̇_d + k_ω (ω_d - ω))``, split
-over the contacts as ``f_i = F/n + c Q z_i``, ``c = (τ - (Q z_C)ᵀ F) / Σ‖z_j‖²`` (the minimum-norm
-split of ``hardware/sim/excitation.py``), with the configured mass, inertia and CoM. Without
-``arm`` nothing is computed and nothing moves.
+Open loop (``commands`` None) the rig excites the platform itself with
+:class:`~hardware.rospo.excitation.PushingExcitation` (its clock starts with the first armed
+tick): the ROSPO turrets push within ±90° of a tangential neutral, all the same way round, so
+they can spin the platform up but never brake it. ω_d therefore only rises (spin-up, then
+pulses with coasts between them, to ``omega_max``), tracked by ``τ = J (ω̇_d + k_ω (ω_d - ω))``
+on the *mocap-derived* state; each turret pushes sideways at the end of its range with a slowly
+varying strength, plus weak station keeping on the CoM; and
+:func:`~hardware.rospo.excitation.allocate_pushing_forces` splits (F, τ) with every turret's
+tangential push ≥ 0. Without ``arm`` nothing is computed and nothing moves.
 
 Safety (DESIGN.md; every stop is kept with its rig time in :attr:`RospoRig.stop_reasons`):
 
@@ -67,20 +72,25 @@ from hardware import forces
 from hardware.backend import AgentMeasurement, RigTick, Vec2
 from hardware.pose_velocity import (
     PlanarPose,
-    PlanarVelocity,
     PlanarVelocityTracker,
     planar_pose,
     point_velocity,
+    predict_rigid,
 )
 from hardware.rospo import esc_protocol as ep
 from hardware.rospo import servo_protocol as sp
 from hardware.rospo import tk3
 from hardware.rospo.config import RigConfig, RigConfigError, load_rig_config
 from hardware.rospo.esc import EscDriver, SerialLinkError
+from hardware.rospo.excitation import (
+    PushingExcitation,
+    allocate_pushing_forces,
+    pushing_sense,
+    sideways,
+)
 from hardware.rospo.mocap import MocapClient, MocapError, RigidBodyFrame
 from hardware.rospo.natnet import ModelDefinitions
 from hardware.rospo.servo import ServoDriver, ServoLinkError
-from hardware.sim.excitation import ExcitationProfile
 
 if TYPE_CHECKING:
     from hardware.rospo.emulated_rig import EmulatedRig
@@ -148,6 +158,7 @@ class RospoRig:
         self._t_loop: float | None = None
         self._platform_pose: PlanarPose | None = None
         self._platform_seen: float = -math.inf
+        self._frame_clock: tuple[float, float] | None = None  # (frames' time, loop time) of a frame
         self._command_f: dict[int, Vec2] = {}
         self._command_t: dict[int, float] = {}
         self._command_obj: dict[int, object] = {}
@@ -155,7 +166,12 @@ class RospoRig:
             a: AgentMeasurement((0.0, 0.0), (0.0, 0.0)) for a in agents}
         self._start_task: asyncio.Task[None] | None = None
         self._opened = False
-        self.excitation_profile = ExcitationProfile()
+        # the sense the turrets at neutral turn the platform: the only one they can drive
+        body_arms = [(x - p.com_offset_m[0], y - p.com_offset_m[1]) for x, y in p.turret_offsets_m]
+        body_neutral = [(math.cos(z), math.sin(z)) for z in config.servo.zero_offsets_rad]
+        self.excitation_profile = PushingExcitation(
+            omega0=pushing_sense(body_arms, body_neutral) * PushingExcitation.omega0)
+        self._excitation_home: Vec2 = (0.0, 0.0)
         self._excitation_t0: float | None = None
 
     @classmethod
@@ -329,6 +345,8 @@ class RospoRig:
         bodies = self._bodies
         if bodies is None:
             return
+        latency = frame.latency_s if frame.latency_s is not None and 0.0 <= frame.latency_s < 0.1 else 0.0
+        self._frame_clock = (frame.time_s + latency, frame.received_at)
         ours = {bodies.platform, *(b for b in bodies.turrets if b is not None)}
         poses = {i: p for i, p in frame.bodies.items() if i in ours}
         self.tracker.update(frame.frame_number, frame.time_s, poses, frame.models_changed)
@@ -350,8 +368,8 @@ class RospoRig:
             if commands is not None:
                 self._take_commands(commands, loop_now)
                 self._drive(loop_now)
-        meas = {a: self._measure(i, a) for i, a in enumerate(self.agents)}
-        return RigTick(k, t, meas, self._truth(), self._status(loop_now))
+        meas = {a: self._measure(i, a, loop_now) for i, a in enumerate(self.agents)}
+        return RigTick(k, t, meas, self._truth(loop_now), self._status(loop_now))
 
     def _check_safety(self, loop_now: float) -> None:
         if self._halted:
@@ -380,25 +398,34 @@ class RospoRig:
         return None
 
     def _excitation(self, t: float) -> dict[int, Vec2] | None:
-        """Open-loop forces (N, world) from the excitation profile and the mocap state."""
-        truth = self._truth()
+        """Open-loop forces (N, world) from the excitation and the mocap state."""
+        truth = self._mocap_state(asyncio.get_running_loop().time())
         if truth is None:
             return None
+        p_c: list[float] = truth["p_c"]  # type: ignore[assignment]
         if self._excitation_t0 is None:
             self._excitation_t0 = t
+            self._excitation_home = (p_c[0], p_c[1])
         p = self.excitation_profile
-        v_d, a_d, w_d, dw_d = p.desired(t - self._excitation_t0)
+        s = t - self._excitation_t0
+        w_d, dw_d = p.rate(s)
         m, J = self.config.platform.mass_kg, self.config.platform.inertia_kg_m2
         v_c: list[float] = truth["v_c"]  # type: ignore[assignment]
         omega: float = truth["omega"]  # type: ignore[assignment]
+        theta: float = truth["theta"]  # type: ignore[assignment]
         z_c: list[float] = truth["z_c"]  # type: ignore[assignment]
         z: list[list[float]] = truth["z"]  # type: ignore[assignment]
-        F = (m * (a_d[0] + p.k_v * (v_d[0] - v_c[0])), m * (a_d[1] + p.k_v * (v_d[1] - v_c[1])))
+        arms = [(zi[0] + z_c[0], zi[1] + z_c[1]) for zi in z]
+        neutral = [(math.cos(theta + zero), math.sin(theta + zero))
+                   for zero in self.config.servo.zero_offsets_rad]
+        push = p.push(s, len(arms))
+        e = sideways(arms, neutral)
+        home = self._excitation_home
+        F = (sum(a * d[0] for a, d in zip(push, e)) - m * (p.k_v * v_c[0] + p.k_p * (p_c[0] - home[0])),
+             sum(a * d[1] for a, d in zip(push, e)) - m * (p.k_v * v_c[1] + p.k_p * (p_c[1] - home[1])))
         tau = J * (dw_d + p.k_omega * (w_d - omega))
-        spread = sum(zx * zx + zy * zy for zx, zy in z)
-        c = (tau - (-z_c[1] * F[0] + z_c[0] * F[1])) / spread if spread > 0 else 0.0
-        n = len(z)
-        return {a: (F[0] / n - c * zi[1], F[1] / n + c * zi[0]) for a, zi in zip(self.agents, z)}
+        forces_world = allocate_pushing_forces(F, tau, arms, neutral, push)
+        return dict(zip(self.agents, forces_world, strict=True))
 
     def _take_commands(self, commands: Mapping[int, Vec2], loop_now: float) -> None:
         for agent, value in commands.items():
@@ -424,7 +451,7 @@ class RospoRig:
             return
         esc, servo = self.esc, self.servo
         assert esc is not None and servo is not None
-        yaw = self._platform_pose.yaw if self._platform_pose is not None else None
+        yaw = self._yaw_now(loop_now)
         if yaw is None or self.platform_age_s(loop_now) > self.config.safety.mocap_timeout_s:
             return  # no heading, no direction: nothing is commanded (and nothing starts)
         speeds, angles = self._inverse(yaw)
@@ -485,11 +512,43 @@ class RospoRig:
             return None
         return feedback.position_rad[self.config.servo.channels[i] - 1]
 
-    def _measure(self, i: int, agent: int) -> AgentMeasurement:
+    def _frames_now(self, loop_now: float) -> float | None:
+        """The frames' time base (s) at loop time ``loop_now``: the last frame's capture time
+        plus Motive's own latency plus the time since it arrived."""
+        if self._frame_clock is None:
+            return None
+        frame_t, received = self._frame_clock
+        return frame_t + max(0.0, loop_now - received)
+
+    def _predicted(self, turret: int | None, loop_now: float
+                   ) -> tuple[Vec2, Vec2, float] | None:
+        """(position, velocity, platform yaw) now of a turret body (the platform's origin for
+        None), the line fits carried forward to the tick (pose_velocity.predict_rigid)."""
+        bodies = self._bodies
+        t_now = self._frames_now(loop_now)
+        if bodies is None or t_now is None:
+            return None
+        platform = self.tracker.latest.get(bodies.platform)
+        if platform is None:
+            return None
+        point = self.tracker.latest.get(turret) if turret is not None else None
+        if turret is not None and point is None:
+            return None
+        # never further ahead than a frame gap the safety checks allow
+        t_now = min(t_now, platform.t_latest + self.config.safety.mocap_timeout_s)
+        return predict_rigid(platform, point, t_now)
+
+    def _yaw_now(self, loop_now: float) -> float | None:
+        predicted = self._predicted(None, loop_now)
+        if predicted is not None:
+            return predicted[2]
+        return self._platform_pose.yaw if self._platform_pose is not None else None
+
+    def _measure(self, i: int, agent: int, loop_now: float) -> AgentMeasurement:
         last = self._last_meas[agent]
         f = last.f
         w, s = self._rotor_hz(i), self._servo_rad(i)
-        yaw = self._platform_pose.yaw if self._platform_pose is not None else None
+        yaw = self._yaw_now(loop_now)
         if w is None:
             self.stale[STALE_NO_MOTOR_DATA] += 1
         elif s is None:
@@ -499,7 +558,7 @@ class RospoRig:
         else:
             f = forces.turret_force_world(w, s, yaw + self.config.servo.zero_offsets_rad[i],
                                           self.config.platform.thrust_coefficient)
-        vel = self._contact_velocity(i)
+        vel = self._contact_velocity(i, loop_now)
         if vel is None:
             self.stale[STALE_NO_VELOCITY] += 1
             vel = last.vel
@@ -507,52 +566,60 @@ class RospoRig:
         self._last_meas[agent] = meas
         return meas
 
-    def _contact_velocity(self, i: int) -> Vec2 | None:
+    def _contact_velocity(self, i: int, loop_now: float) -> Vec2 | None:
         bodies = self._bodies
         if bodies is None:
             return None
         turret = bodies.turrets[i]
         if turret is not None:
-            estimate = self.tracker.latest.get(turret)
-            if estimate is not None:
-                return estimate.vx, estimate.vy
-        platform = self.tracker.latest.get(bodies.platform)
-        if platform is None:
+            predicted = self._predicted(turret, loop_now)
+            if predicted is not None:
+                return predicted[1]
+        predicted = self._predicted(None, loop_now)
+        if predicted is None:
             return None
         if turret is not None:
             self.stale[VELOCITY_FROM_PLATFORM] += 1
-        return platform.point_velocity(self.config.platform.turret_offsets_m[i])
+        platform = self.tracker.latest[bodies.platform]
+        (vx, vy), yaw = predicted[1], predicted[2]
+        return point_velocity(vx, vy, platform.omega, yaw, self.config.platform.turret_offsets_m[i])
 
-    def _platform_estimate(self) -> PlanarVelocity | None:
-        bodies = self._bodies
-        return None if bodies is None else self.tracker.latest.get(bodies.platform)
+    def _truth(self, loop_now: float) -> dict[str, object] | None:
+        """The published truth: the emulated platform's own state when the rig is emulated
+        (exact, at the tick), else the mocap-derived state."""
+        emulated = self._emulated
+        if emulated is not None and not emulated.closed:
+            return emulated.truth().as_message()
+        return self._mocap_state(loop_now)
 
-    def _truth(self) -> dict[str, object] | None:
-        """Mocap-derived state at the smoothed estimate's time (see the module docstring)."""
-        est = self._platform_estimate()
+    def _mocap_state(self, loop_now: float) -> dict[str, object] | None:
+        """The load's state now, from the line fits carried forward to the tick."""
         bodies = self._bodies
-        if est is None or bodies is None:
+        origin = self._predicted(None, loop_now)
+        if origin is None or bodies is None:
             return None
+        platform = self.tracker.latest[bodies.platform]
+        (ox, oy), (vx, vy), yaw = origin
         p = self.config.platform
-        c, s = math.cos(est.yaw), math.sin(est.yaw)
+        c, s = math.cos(yaw), math.sin(yaw)
 
         def body_to_world(r: Vec2) -> Vec2:
-            return est.x + c * r[0] - s * r[1], est.y + s * r[0] + c * r[1]
+            return ox + c * r[0] - s * r[1], oy + s * r[0] + c * r[1]
 
         p_c = body_to_world(p.com_offset_m)
-        v_c = point_velocity(est.vx, est.vy, est.omega, est.yaw, p.com_offset_m)
+        v_c = point_velocity(vx, vy, platform.omega, yaw, p.com_offset_m)
         contacts = []
         for i, turret in enumerate(bodies.turrets):
-            t_est = self.tracker.latest.get(turret) if turret is not None else None
-            contacts.append((t_est.x, t_est.y) if t_est is not None
+            predicted = self._predicted(turret, loop_now) if turret is not None else None
+            contacts.append(predicted[0] if predicted is not None
                             else body_to_world(p.turret_offsets_m[i]))
         n = len(contacts)
         g = (sum(q[0] for q in contacts) / n, sum(q[1] for q in contacts) / n)
         return {
             "p_c": [p_c[0], p_c[1]],
-            "theta": math.remainder(est.yaw, 2.0 * math.pi),
+            "theta": math.remainder(yaw, 2.0 * math.pi),
             "v_c": [v_c[0], v_c[1]],
-            "omega": est.omega,
+            "omega": platform.omega,
             "contacts": [[q[0], q[1]] for q in contacts],
             "m": p.mass_kg,
             "J": p.inertia_kg_m2,
@@ -576,4 +643,8 @@ class RospoRig:
             "rig": RIG_NAME,
             "phase": esc.phase.value if esc is not None else "closed",
             "tracked": tracked,
+            # the 1 kHz command metronome: periods, late ones (> 1.5 ms), the longest (ms)
+            "esc_commands": ({"periods": esc.tick_stats.periods, "late": esc.tick_stats.late,
+                              "max_ms": 1e3 * esc.tick_stats.max_interval_s}
+                             if esc is not None else None),
         }

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from hardware.sim.load import RigidLoad, Vec2
 
 
-def _smoothstep(x: float) -> tuple[float, float]:
+def smoothstep(x: float) -> tuple[float, float]:
     """s(x) = 3x² - 2x³ on [0, 1] and its derivative."""
     if x <= 0.0:
         return 0.0, 0.0
@@ -49,7 +49,13 @@ class ExcitationProfile:
 
     def desired(self, t: float) -> tuple[Vec2, Vec2, float, float]:
         """(v_d, v̇_d, ω_d, ω̇_d) at time t."""
-        env, denv = _smoothstep(t / self.spinup_s)
+        v_d, a_d = self.velocity(t)
+        w_d, dw_d = self.rate(t)
+        return v_d, a_d, w_d, dw_d
+
+    def velocity(self, t: float) -> tuple[Vec2, Vec2]:
+        """(v_d, v̇_d) at time t: the Lissajous curve, faded in over the spin-up."""
+        env, denv = smoothstep(t / self.spinup_s)
         denv /= self.spinup_s
         wx = 2.0 * math.pi / self.v_period_x
         wy = 2.0 * math.pi / self.v_period_y
@@ -57,15 +63,21 @@ class ExcitationProfile:
         sy, cy = math.sin(wy * t + 1.0), math.cos(wy * t + 1.0)
         v_d = (self.v_amp * env * sx, self.v_amp * env * sy)
         a_d = (self.v_amp * (denv * sx + env * wx * cx), self.v_amp * (denv * sy + env * wy * cy))
+        return v_d, a_d
+
+    def rate(self, t: float) -> tuple[float, float]:
+        """(ω_d, ω̇_d) at time t: spin-up to omega0, then the oscillation of sign-constant ω."""
+        env, denv = smoothstep(t / self.spinup_s)
+        denv /= self.spinup_s
         ww = 2.0 * math.pi / self.omega_period
         tv = t - self.spinup_s
-        osc_env, dosc_env = _smoothstep(tv / self.spinup_s)
+        osc_env, dosc_env = smoothstep(tv / self.spinup_s)
         dosc_env /= self.spinup_s
         so, co = math.sin(ww * tv), math.cos(ww * tv)
-        w_d = self.omega0 * env + self.omega_amp * math.copysign(1.0, self.omega0) * osc_env * so
-        dw_d = self.omega0 * denv + self.omega_amp * math.copysign(1.0, self.omega0) * (
-            dosc_env * so + osc_env * ww * co)
-        return v_d, a_d, w_d, dw_d
+        sign = math.copysign(1.0, self.omega0)
+        w_d = self.omega0 * env + self.omega_amp * sign * osc_env * so
+        dw_d = self.omega0 * denv + self.omega_amp * sign * (dosc_env * so + osc_env * ww * co)
+        return w_d, dw_d
 
 
 def allocate_forces(load: RigidLoad, F: Vec2, tau: float) -> list[Vec2]:

@@ -105,6 +105,13 @@ class Truth:
     m: float
     J: float
 
+    def as_message(self) -> dict[str, object]:
+        """The truth message's fields (DESIGN.md), JSON-ready."""
+        return {"p_c": [self.p_c[0], self.p_c[1]], "theta": self.theta,
+                "v_c": [self.v_c[0], self.v_c[1]], "omega": self.omega,
+                "contacts": [[p[0], p[1]] for p in self.contacts], "m": self.m, "J": self.J,
+                "z_c": [self.z_c[0], self.z_c[1]], "z": [[z[0], z[1]] for z in self.z]}
+
 
 ExternalWrench = Callable[[LoadState], tuple[Vec2, float]]
 

@@ -305,11 +305,7 @@ class SimRig:
         self.battery_v = max(BATTERY_EMPTY_V, v)
 
     def _truth(self) -> dict[str, object]:
-        tr = self.physics.truth()
-        return {"p_c": [tr.p_c[0], tr.p_c[1]], "theta": tr.theta, "v_c": [tr.v_c[0], tr.v_c[1]],
-                "omega": tr.omega, "contacts": [[p[0], p[1]] for p in tr.contacts],
-                "m": tr.m, "J": tr.J, "z_c": [tr.z_c[0], tr.z_c[1]],
-                "z": [[z[0], z[1]] for z in tr.z]}
+        return self.physics.truth().as_message()
 
     def _status(self, rotor: Sequence[float], servo: Sequence[float]) -> dict[str, object]:
         return {"rotor_hz": list(rotor), "servo_rad": list(servo), "battery_v": self.battery_v,
