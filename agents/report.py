@@ -5,8 +5,9 @@ SOURCE is one of
 - a recording (``run.mcap``, layout in :mod:`agents.recording`): per quantity (ω, ẑ_i, ẑ_C, J, m,
   v_C) every agent's estimate against the truth over time, the errors over time (log scale), the
   consensus signals (f̃, η̃), each agent's phase timeline, the measurements, the rig status, the
-  network as the agents saw it (latency, stale neighbour messages) and the final link statistics
-  when the recording holds the run summary; a table of final estimates and errors;
+  network as the agents saw it (latency, stale neighbour messages), each directed link's loss,
+  delay and stale counts over time (from the agents' health reports), and the final link
+  statistics when the recording holds the run summary; a table of final estimates and errors;
 - a run summary (``summary.json``, DESIGN.md "Run summary"): the final estimates and errors per
   agent (table and bar chart) and the link statistics;
 - a sweep directory (``sweep.json`` + ``runs.csv``): the sweep's plots and page again
@@ -21,6 +22,7 @@ schemas; one that does not fit is left out and counted per reason (listed in the
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -386,6 +388,62 @@ def _plot_links(links: Mapping[str, Mapping[str, Any]], out_dir: Path) -> tuple[
     return title, _save(fig, out_dir / "links.png")
 
 
+def link_series(run: RecordedRun) -> dict[str, list[tuple[float, dict[str, Any]]]]:
+    """Per directed link, its counters over time: the receiving agent's health reports
+    (every ~0.2 s in the estimate stream, cumulative since the run began), in time order."""
+    out: dict[str, list[tuple[float, dict[str, Any]]]] = {}
+    for msgs in run.estimates.values():
+        for m in msgs:
+            health = m.get("health")
+            links = health.get("links") if isinstance(health, dict) else None
+            if not isinstance(links, dict):
+                continue
+            for name, stats in links.items():
+                if isinstance(stats, dict):
+                    out.setdefault(str(name), []).append((float(m["t"]), stats))
+    for series in out.values():
+        series.sort(key=lambda item: item[0])
+    return dict(sorted(out.items()))
+
+
+def windowed_loss(series: Sequence[tuple[float, Mapping[str, Any]]]
+                  ) -> tuple[list[float], list[float]]:
+    """(t, loss rate) between consecutive reports: Δdropped / Δsent, NaN where nothing was
+    sent; the cumulative counters of a restarted agent (sent going down) restart the
+    difference."""
+    ts, rates = [], []
+    for (_, a), (t, b) in itertools.pairwise(series):
+        sent = _num(b.get("sent")) - _num(a.get("sent"))
+        dropped = _num(b.get("dropped")) - _num(a.get("dropped"))
+        ts.append(t)
+        rates.append(dropped / sent if sent > 0 and dropped >= 0 else math.nan)
+    return ts, rates
+
+
+def _plot_links_over_time(run: RecordedRun, out_dir: Path) -> tuple[str, Path] | None:
+    series = link_series(run)
+    if not series:
+        return None
+    fig = _figure(10, 8)
+    axes = fig.subplots(3, 1, sharex=True)
+    for pos, (name, points) in enumerate(series.items()):
+        colour = _colour(pos)
+        t, loss = windowed_loss(points)
+        axes[0].plot(t, loss, color=colour, linewidth=1, label=name)
+        ts = [p[0] for p in points]
+        axes[1].plot(ts, [_num((p[1].get("delay_ms") or {}).get("p95")) for p in points],
+                     color=colour, linewidth=1, label=name)
+        axes[2].plot(ts, [_num(p[1].get("stale")) for p in points], color=colour,
+                     linewidth=1, label=name)
+    _finish(axes[0], "loss rate per report")
+    _finish(axes[1], "delay p95 so far (ms)")
+    _finish(axes[2], "stale (cumulative)")
+    axes[-1].set_xlabel("t (s)")
+    title = "link statistics over time (directed links, counted at the receiver)"
+    fig.suptitle(title)
+    return title, _save(fig, out_dir / "links_over_time.png")
+
+
 def _plot_final_errors(finals: Mapping[str, tuple[dict, dict | None]], out_dir: Path
                        ) -> tuple[str, Path]:
     agents = sorted(finals, key=_agent_key)
@@ -602,6 +660,9 @@ def _recording_report(source: Path, out_dir: Path) -> Path:
     links = _links_of(run.summary)
     if links:
         plots.append(_plot_links(links, out_dir))
+    over_time = _plot_links_over_time(run, out_dir)
+    if over_time is not None:
+        plots.append(over_time)
     finals: dict[str, tuple[dict, dict | None]] = {}
     last_t = None
     for pos, a in enumerate(agents):

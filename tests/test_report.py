@@ -17,7 +17,16 @@ from agents.cli_sweep import report
 from agents.estimator import preset
 from agents.recording import Recorder
 from agents.replay import replay
-from agents.report import ReportError, make_report, phase_segments, read_run, thin, truth_of
+from agents.report import (
+    ReportError,
+    link_series,
+    make_report,
+    phase_segments,
+    read_run,
+    thin,
+    truth_of,
+    windowed_loss,
+)
 from agents.scoring import QUANTITIES, estimate_errors
 from agents.simulate import simulate_load
 from agents.summary import estimate_dict
@@ -25,11 +34,12 @@ from agents.sweep import SimulatedInput, SweepError, SweepSpec, run_sweep
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport import codec, keys
-from transport.faults import FaultPlan, LinkFaults
+from transport.faults import FaultPlan, LinkFaults, LinkModel
 
 NS = "rospo"
 SECONDS = 3.0
 RATE = 500
+HEALTH_DROP = 0.2
 
 
 def assert_png(path: Path) -> None:
@@ -75,6 +85,11 @@ def recording(tmp_path_factory: pytest.TempPathFactory):
               "faults": plan.to_dict(), "rig": "sim"}
     base_ns = 1_700_000_000_000_000_000
     per_tick = iter(estimates)
+    # the agents' health reports carry their incoming links' counters, as live agents send them
+    # every 0.2 s: here from the fault model itself, on a 20 % loss plan of its own
+    health_plan = FaultPlan(default=LinkFaults(drop=HEALTH_DROP), seed=4)
+    incoming = {i: {j: LinkModel(health_plan, j, i) for j in topo.neighbours(i)}
+                for i in topo.agents}
     with Recorder(path, config) as rec:
         for tick, tr in zip(sim.ticks, sim.truths):
             ns = base_ns + int(tick.t * 1e9)
@@ -89,9 +104,15 @@ def recording(tmp_path_factory: pytest.TempPathFactory):
                     "tau": 0.0}, ns)
             for _ in topo.agents:
                 e = next(per_tick)
-                rec.write(keys.estimate_key(NS, e.agent), "estimate", {
-                    "v": 1, "k": e.k, "t": e.t, **estimate_dict(e), "lat_ms": 0.4,
-                    "stale": tick.k % 3}, ns + 300_000)
+                msg = {"v": 1, "k": e.k, "t": e.t, **estimate_dict(e), "lat_ms": 0.4,
+                       "stale": tick.k % 3}
+                links = incoming[e.agent]
+                for link in links.values():
+                    link.transmit(tick.t)
+                if tick.k % 100 == 99:
+                    msg["health"] = {"links": {f"{j}->{e.agent}": link.stats().to_dict()
+                                               for j, link in links.items()}}
+                rec.write(keys.estimate_key(NS, e.agent), "estimate", msg, ns + 300_000)
             if tick.k % 50 == 0:
                 status = codec.example("status")
                 status.update(k=tick.k, t=tick.t, armed=tick.k > 500)
@@ -121,7 +142,7 @@ def test_report_from_a_recording(recording, tmp_path: Path) -> None:
     pngs = linked_pngs(page)
     expected = {f"estimate_{q}.png" for q in QUANTITIES} | {
         "errors.png", "consensus.png", "phases.png", "network.png", "measurements.png",
-        "status.png", "links.png"}
+        "status.png", "links.png", "links_over_time.png"}
     assert {p.name for p in pngs} == expected
     assert set(tmp_path.glob("*.png")) == set(pngs)
     for png in pngs:
@@ -166,6 +187,28 @@ def test_recording_is_read_whole_and_derived_truth_is_exact(recording) -> None:
 
 
 @pytest.mark.slow
+def test_link_statistics_over_time_follow_the_counters(recording) -> None:
+    path, _, _ = recording
+    series = link_series(read_run(path))
+    assert set(series) == {"1->2", "2->1", "2->3", "3->2", "3->4", "4->3"}
+    for name, points in series.items():
+        # one report every 100 ticks of the 3 s run, cumulative counters
+        assert len(points) == int(SECONDS * RATE) // 100, name
+        assert [p[1]["sent"] for p in points] == [100 * (n + 1) for n in range(len(points))]
+        t, loss = windowed_loss(points)
+        assert len(t) == len(points) - 1 and t == sorted(t)
+        dropped = points[-1][1]["dropped"] - points[0][1]["dropped"]
+        # the windows add up to the counters, and the realised loss is the plan's
+        assert sum(r * 100 for r in loss) == pytest.approx(dropped)
+        n = 100 * len(loss)
+        assert abs(dropped / n - HEALTH_DROP) < 4 * (HEALTH_DROP * (1 - HEALTH_DROP) / n) ** 0.5
+    # a restarted agent's counters start again: that window is unknown, not negative
+    restarted = [(0.0, {"sent": 500, "dropped": 90}), (0.2, {"sent": 100, "dropped": 20}),
+                 (0.4, {"sent": 200, "dropped": 45})]
+    assert windowed_loss(restarted)[1][1] == pytest.approx(0.25)
+    assert windowed_loss(restarted)[1][0] != windowed_loss(restarted)[1][0]  # NaN
+
+
 def test_a_torn_recording_still_gives_a_report(recording, tmp_path: Path) -> None:
     path = recording[0]
     data = path.read_bytes()
