@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -85,3 +86,25 @@ def test_random_loads_are_reasonable() -> None:
         p = LoadParams.random(seed, 3 + seed % 6)
         assert 1.0 <= p.mass <= 10.0
         assert math.hypot(*p.centroid_offset) <= 0.2 + 1e-12
+
+
+@pytest.mark.parametrize("dt", [0.004, -0.003])
+def test_truth_advanced_is_the_free_motion(dt: float) -> None:
+    """With no force the load translates at v_C and turns at ω about its CoM: a truth carried
+    by dt (either way) is the truth the load reaches after dt."""
+    load = RigidLoad(LoadParams.rospo(),
+                     LoadState(p_c=(0.2, -0.1), theta=0.7, v_c=(0.3, -0.2), omega=2.1))
+    zero = [(0.0, 0.0)] * load.params.n
+    for _ in range(10):
+        load.step(zero, 0.002)
+    now = load.truth()
+    later = RigidLoad(load.params, replace(load.state), t=load.t)
+    later.step(zero, dt)
+    expected, got = later.truth(), now.advanced(dt)
+    assert got.t == pytest.approx(expected.t)
+    assert got.theta == pytest.approx(expected.theta, abs=1e-9)
+    for a, b in [(got.p_c, expected.p_c), (got.v_c, expected.v_c), (got.z_c, expected.z_c),
+                 *zip(got.contacts, expected.contacts), *zip(got.z, expected.z),
+                 *zip(got.contact_velocities, expected.contact_velocities)]:
+        assert a == pytest.approx(b, abs=1e-9)
+    assert now.advanced(0.0) == now

@@ -164,6 +164,7 @@ class EmulatedRig:
         profile = dataclasses.replace(PlatformProfile.ideal(),
                                       thrust=ThrustModel.unlimited(p.thrust_coefficient))
         self.physics = PlatformPhysics(params, offsets, profile, config.emulate.seed)
+        self._physics_t0: float | None = None  # monotonic time of physics time 0
         self.lock = threading.Lock()
         self.flight_ctrl = FlightCtrlModel(FlightCtrlModelConfig(motors=max(config.esc.motors)))
         self.servo_board = ServoBoardModel()
@@ -188,6 +189,17 @@ class EmulatedRig:
     def truth(self) -> Truth:
         with self.lock:
             return self.physics.truth()
+
+    def truth_at(self, when: float) -> Truth:
+        """The platform's state at ``time.monotonic()`` instant ``when``: the physics runs
+        behind the clock by up to a step (and a busy thread), so its latest state is carried
+        to that instant (:meth:`Truth.advanced`)."""
+        with self.lock:
+            truth = self.physics.truth()
+            origin = self._physics_t0
+        if origin is None:
+            return truth
+        return truth.advanced(when - (origin + truth.t))
 
     def platform_yaw(self) -> float:
         with self.lock:
@@ -327,6 +339,8 @@ class EmulatedRig:
         loop = asyncio.get_running_loop()
         frame_period = 1.0 / rate_hz
         t0 = loop.time()
+        with self.lock:
+            self._physics_t0 = t0  # the loop's clock is time.monotonic(), as every loop's here
         t_phys = 0.0
         frame = 0
         while not self._stop.is_set():

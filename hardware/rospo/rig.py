@@ -589,7 +589,7 @@ class RospoRig:
         (exact, at the tick), else the mocap-derived state."""
         emulated = self._emulated
         if emulated is not None and not emulated.closed:
-            return emulated.truth().as_message()
+            return emulated.truth_at(loop_now).as_message()
         return self._mocap_state(loop_now)
 
     def _mocap_state(self, loop_now: float) -> dict[str, object] | None:

@@ -105,6 +105,29 @@ class Truth:
     m: float
     J: float
 
+    def advanced(self, dt: float) -> Truth:
+        """The state ``dt`` s later (or earlier, dt < 0) under constant v_C and ω: the CoM
+        moves by v_C dt, the body turns by ω dt about it (contacts, z_i, z_C and the contact
+        velocities' rotating part turn with it). For carrying a truth sampled a few ms off
+        to the instant a tick describes; exact for the rates, first order for positions."""
+        turn = self.omega * dt
+        c, s = math.cos(turn), math.sin(turn)
+
+        def rot(v: Vec2) -> Vec2:
+            return (c * v[0] - s * v[1], s * v[0] + c * v[1])
+
+        p_c = (self.p_c[0] + self.v_c[0] * dt, self.p_c[1] + self.v_c[1] * dt)
+        contacts = tuple(
+            (p_c[0] + r[0], p_c[1] + r[1])
+            for r in (rot((q[0] - self.p_c[0], q[1] - self.p_c[1])) for q in self.contacts))
+        velocities = tuple(
+            (self.v_c[0] + w[0], self.v_c[1] + w[1])
+            for w in (rot((u[0] - self.v_c[0], u[1] - self.v_c[1]))
+                      for u in self.contact_velocities))
+        return replace(self, t=self.t + dt, p_c=p_c, theta=self.theta + turn,
+                       contacts=contacts, contact_velocities=velocities,
+                       z=tuple(rot(z) for z in self.z), z_c=rot(self.z_c))
+
     def as_message(self) -> dict[str, object]:
         """The truth message's fields (DESIGN.md), JSON-ready."""
         return {"p_c": [self.p_c[0], self.p_c[1]], "theta": self.theta,
