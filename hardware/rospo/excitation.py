@@ -45,12 +45,15 @@ class PushingExcitation:
     Push: strength ``push_n`` ± ``push_swing_n`` N, turret i swinging with period
     ``push_periods_s[i % len]`` s, faded in over ``push_fade_s`` once the spin-up is done (a push
     on a slowly turning platform would carry it far). Station keeping: ``k_v`` 1/s, ``k_p`` 1/s².
-    The defaults reach 2.2 rad/s at 3 + 4 × 12 - 6 = 45 s."""
+    The defaults reach 1.6 rad/s at 3 + 4 × 12 - 6 = 45 s. Why not faster: stage 10's
+    v_C = v_i + ω Q (ẑ_C - ẑ_i) turns every mm of position error into ω mm/s, and at 2.2 rad/s
+    (pulses of 0.1 rad/s²) one live 60 s run in five on 2 cores ended with v_C 7 cm/s off;
+    at 1.6 rad/s the worst of five was under 3 cm/s. J stays well identified with 0.05 rad/s²."""
 
     omega0: float = 1.0
-    omega_max: float = 2.2
+    omega_max: float = 1.6
     spinup_s: float = 3.0
-    pulse_accel: float = 0.1
+    pulse_accel: float = 0.05
     pulse_s: float = 6.0
     coast_s: float = 6.0
     k_omega: float = 2.0
