@@ -6,9 +6,10 @@ from __future__ import annotations
 import asyncio
 import math
 import random
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import pytest
+from waiting import eventually
 
 from hardware.rospo import esc_protocol as ep
 from hardware.rospo import tk3
@@ -418,15 +419,6 @@ def test_config_errors_are_one_clear_exception() -> None:
 
 
 # ------------------------------------------------------------------ the asyncio driver on a pty
-
-
-async def eventually(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    """Wait (bounded, generous: the machine is shared) until ``predicate()`` holds."""
-    for _ in range(round(timeout_s / 0.01)):
-        if predicate():
-            return True
-        await asyncio.sleep(0.01)
-    return predicate()
 
 
 async def _feed_speeds(driver: EscDriver, speeds: list[float]) -> None:

@@ -25,11 +25,8 @@ from hardware.process import EXIT_BAD_OPTIONS, HardwareOptions, main
 from transport import codec, keys
 from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
 from transport.session import (
-    free_tcp_port,
     open_session,
     peer_config,
-    router_config,
-    tcp_endpoint,
     wait_for_router,
 )
 
@@ -37,13 +34,6 @@ REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 20.0  # only reached when something is broken
 RATE_HZ = 200.0
 STATUS_EVERY = 20  # ticks between status messages at 200 Hz (10 Hz)
-
-
-@pytest.fixture(scope="module")
-def router_endpoint() -> Iterator[str]:
-    endpoint = tcp_endpoint(free_tcp_port())
-    with open_session(router_config([endpoint])):
-        yield endpoint
 
 
 @pytest.fixture

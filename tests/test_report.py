@@ -6,11 +6,11 @@ from __future__ import annotations
 import itertools
 import json
 import re
-import struct
 from pathlib import Path
 
 import pytest
 import typer
+from png_check import assert_png
 from typer.testing import CliRunner
 
 from agents.cli_sweep import report
@@ -40,18 +40,6 @@ NS = "rospo"
 SECONDS = 3.0
 RATE = 500
 HEALTH_DROP = 0.2
-
-
-def assert_png(path: Path) -> None:
-    from matplotlib.image import imread
-
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
-    width, height = struct.unpack(">II", data[16:24])
-    assert width > 100 and height > 100
-    pixels = imread(path)
-    assert pixels.shape[:2] == (height, width)
-    assert pixels.std() > 0.01
 
 
 def linked_pngs(page: Path) -> list[Path]:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import asyncio
 import math
 import random
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
+from waiting import eventually
 
 from hardware.rospo import servo_protocol as sp
 from hardware.rospo import tk3
@@ -290,15 +290,6 @@ def test_malformed_frames_flag_rx_error_in_feedback() -> None:
 
 
 # ------------------------------------------------------------------ driver on a pty
-
-
-async def eventually(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    """Wait (bounded, generous: the machine is shared) until ``predicate()`` holds."""
-    for _ in range(round(timeout_s / 0.01)):
-        if predicate():
-            return True
-        await asyncio.sleep(0.01)
-    return predicate()
 
 
 async def test_driver_over_pty() -> None:

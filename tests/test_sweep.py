@@ -10,12 +10,12 @@ import os
 import re
 import shutil
 import signal
-import struct
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import typer
+from png_check import assert_png
 from typer.testing import CliRunner
 
 from agents.cli_sweep import sweep
@@ -47,19 +47,6 @@ VOLATILE = ("wall_s", "worker")  # the only columns allowed to differ between id
 RESULTS = [c for c in COLUMNS if c.startswith(("rms_", "last_", "conv_"))] + [
     "sent", "delivered", "dropped", "duplicated", "stale", "loss", "delay_p50_ms",
     "delay_p95_ms", "delay_p99_ms", "ticks"]
-
-
-def assert_png(path: Path) -> None:
-    """A decodable PNG with some content (not one flat colour)."""
-    from matplotlib.image import imread
-
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
-    width, height = struct.unpack(">II", data[16:24])
-    assert width > 100 and height > 100
-    pixels = imread(path)
-    assert pixels.shape[:2] == (height, width)
-    assert pixels.std() > 0.01
 
 
 def stable(row: dict[str, str]) -> dict[str, str]:

@@ -37,13 +37,6 @@ NS = "test-transport"
 TIMEOUT_S = 15.0  # generous: only reached when something is broken
 
 
-@pytest.fixture(scope="module")
-def router_endpoint() -> Iterator[str]:
-    endpoint = tcp_endpoint(free_tcp_port())
-    with open_session(router_config([endpoint])):
-        yield endpoint
-
-
 @pytest.fixture
 def open_peer(router_endpoint: str) -> Iterator[Callable[[], zenoh.Session]]:
     sessions: list[zenoh.Session] = []
