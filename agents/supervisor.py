@@ -334,8 +334,7 @@ class Supervisor:
         return {"config": self.config_record(), "ticks": ticks, "agents": agents,
                 "links": dict(sorted(links.items())), "stops": st.stops,
                 "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
-                                                    "fault", "cpu_s", "esc_commands")
-                        if k in status or k != "esc_commands"},
+                                                    "fault", "cpu_s", "esc_commands")},
                 "failed": self.failed, "supervisor_rejected": self.rejects.total,
                 "supervisor_cpu_s": time.process_time()}
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import re
 from pathlib import Path
 
@@ -193,8 +194,8 @@ def test_link_statistics_over_time_follow_the_counters(recording) -> None:
     # a restarted agent's counters start again: that window is unknown, not negative
     restarted = [(0.0, {"sent": 500, "dropped": 90}), (0.2, {"sent": 100, "dropped": 20}),
                  (0.4, {"sent": 200, "dropped": 45})]
-    assert windowed_loss(restarted)[1][1] == pytest.approx(0.25)
-    assert windowed_loss(restarted)[1][0] != windowed_loss(restarted)[1][0]  # NaN
+    rates = windowed_loss(restarted)[1]
+    assert math.isnan(rates[0]) and rates[1] == pytest.approx(0.25)
 
 
 def test_a_torn_recording_still_gives_a_report(recording, tmp_path: Path) -> None:

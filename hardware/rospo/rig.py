@@ -363,13 +363,20 @@ class RospoRig:
         self._t, self._t_loop = t, loop_now
         if self._opened:
             self._check_safety(loop_now)
-            if commands is None and self.arm_requested and not self._halted:
-                commands = self._excitation(t)
-            if commands is not None:
-                self._take_commands(commands, loop_now)
-                self._drive(loop_now)
+        exciting = self._opened and commands is None and self.arm_requested and not self._halted
+        emulated = self._emulated if self._emulated is not None and not self._emulated.closed \
+            else None
+        # one mocap state per tick, for the excitation and (on the real rig) the truth
+        mocap = self._mocap_state(loop_now) if exciting or emulated is None else None
+        if exciting:
+            commands = self._excitation(t, mocap)
+        if self._opened and commands is not None:
+            self._take_commands(commands, loop_now)
+            self._drive(loop_now)
         meas = {a: self._measure(i, a, loop_now) for i, a in enumerate(self.agents)}
-        return RigTick(k, t, meas, self._truth(loop_now), self._status(loop_now))
+        # against an emulated rig the truth is its physics (exact), else the mocap state
+        truth = emulated.truth_at(loop_now).as_message() if emulated is not None else mocap
+        return RigTick(k, t, meas, truth, self._status(loop_now))
 
     def _check_safety(self, loop_now: float) -> None:
         if self._halted:
@@ -397,9 +404,9 @@ class RospoRig:
             return f"mocap: platform untracked for {age:.2f} s (> {limit:g} s)"
         return None
 
-    def _excitation(self, t: float) -> dict[int, Vec2] | None:
-        """Open-loop forces (N, world) from the excitation and the mocap state."""
-        truth = self._mocap_state(asyncio.get_running_loop().time())
+    def _excitation(self, t: float, truth: Mapping[str, object] | None
+                    ) -> dict[int, Vec2] | None:
+        """Open-loop forces (N, world) from the excitation and the mocap state ``truth``."""
         if truth is None:
             return None
         p_c: list[float] = truth["p_c"]  # type: ignore[assignment]
@@ -583,14 +590,6 @@ class RospoRig:
         platform = self.tracker.latest[bodies.platform]
         (vx, vy), yaw = predicted[1], predicted[2]
         return point_velocity(vx, vy, platform.omega, yaw, self.config.platform.turret_offsets_m[i])
-
-    def _truth(self, loop_now: float) -> dict[str, object] | None:
-        """The published truth: the emulated platform's own state when the rig is emulated
-        (exact, at the tick), else the mocap-derived state."""
-        emulated = self._emulated
-        if emulated is not None and not emulated.closed:
-            return emulated.truth_at(loop_now).as_message()
-        return self._mocap_state(loop_now)
 
     def _mocap_state(self, loop_now: float) -> dict[str, object] | None:
         """The load's state now, from the line fits carried forward to the tick."""
