@@ -104,16 +104,7 @@ class ArcLengthFit:
 
     def add(self, sample: EdgeSample) -> None:
         seg = self._seg
-        # Welford's update of the segment's centred moments.
-        seg.n += 1
-        s, p = sample.s, sample.phi
-        ds = s - seg.ms
-        seg.ms += ds / seg.n
-        dp = p - seg.mp
-        seg.mp += dp / seg.n
-        seg.css += ds * (s - seg.ms)
-        seg.csp += ds * (p - seg.mp)
-        seg.cpp += dp * (p - seg.mp)
+        seg.add(sample.s, sample.phi)
         self.samples += 1
         if self.ready and self.samples & 7:
             return  # converged: |d| moves by parts per million; refresh it every 8th sample
