@@ -15,10 +15,11 @@ offline replay's in-process network delivers. Before stepping, the agent waits (
 own scheduling jitter does not masquerade as network delay: with faults off a live run and the
 replay of its recorded measurements agree, and with faults on they see the same deliveries.
 
-One thread. Zenoh's callbacks put every sample into one queue (`transport.bridge.ThreadInbox`)
-and the process's main thread takes them out, steps, and publishes — no event loop: at 1 500
-samples a second an asyncio hand-off (self-pipe write, epoll wake-up, pipe read per sample) cost
-more CPU than the estimator itself.
+One thread. Zenoh's callbacks queue every sample (`transport.inbox.ThreadInbox`) and the
+process's main thread takes them out, steps, and publishes — no event loop: at 1 500 samples a
+second an asyncio hand-off (self-pipe write, epoll wake-up, pipe read per sample) cost more CPU
+than the estimator itself. Shares are queued quietly: they wake the thread only while a
+measurement waits for them, so a tick costs one wake-up, not one per sample.
 
 Edges. A neighbour whose liveliness token disappears (crash) or whose shares stop arriving for
 `silence_s` while measurements keep coming (a frozen process) loses its edge at once; the
@@ -46,10 +47,11 @@ from agents.processes import PARENT_ENV
 from agents.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
 from topologies import Topology
 from transport import keys
-from transport.bridge import Publisher, Received, ThreadInbox, declare_alive
+from transport.bridge import Publisher, Received, declare_alive
 from transport.codec import MessageError, RejectCounter, decode_or_count
 from transport.fault_spec import FaultSpecError, parse_fault_change
 from transport.faults import FaultPlan, LinkModel
+from transport.inbox import ThreadInbox
 from transport.session import open_session, peer_config
 
 log = logging.getLogger(__name__)
@@ -121,7 +123,8 @@ class AgentNode:
         ns, inbox, s = self.opts.namespace, self.inbox, self.session
         inbox.subscribe(s, keys.meas_key(ns, self.i), "meas")
         for j in self.neighbours:
-            inbox.subscribe(s, keys.share_key(ns, j), f"share {j}")
+            # Quiet: a share is needed at the next measurement, not at once (transport.inbox).
+            inbox.subscribe(s, keys.share_key(ns, j), f"share {j}", quiet=True)
         inbox.subscribe(s, keys.faults_key(ns), "faults")
         inbox.subscribe(s, keys.stop_key(ns), "stop")
         inbox.watch_alive(s, keys.alive_agents_wildcard(ns), "alive")
@@ -143,7 +146,8 @@ class AgentNode:
             deadline = next_watch
             if self.meas_queue:
                 deadline = min(deadline, self.meas_queue[0][0] + self.opts.wait_s)
-            item = self.inbox.get(max(deadline - now, 0.0))
+            # A held measurement waits for shares: then they must wake us.
+            item = self.inbox.get(max(deadline - now, 0.0), quiet_wakes=bool(self.meas_queue))
             while item is not None and not self.stopped:
                 self._dispatch(*item)
                 item = self.inbox.get(0)

@@ -1,5 +1,6 @@
-"""Hand-off from Zenoh's callback threads into an asyncio loop (or one consumer thread),
-liveliness, and publishing.
+"""Hand-off from Zenoh's callback threads into an asyncio loop, liveliness, and publishing.
+
+A process with one consumer thread and no loop uses `transport.inbox` instead.
 
 Zenoh runs subscriber callbacks on its own threads; a slow callback there stalls unrelated
 topics, and calling Zenoh from inside one can deadlock. So the callbacks installed here only
@@ -253,76 +254,6 @@ def watch_alive(
         key_expr, on_sample, history=history
     )
     return sub
-
-
-class ThreadInbox:
-    """Samples of several subscriptions, handed to **one consumer thread** through a
-    `queue.SimpleQueue` — no event loop in between.
-
-    For a process whose whole job is to react to a few topics at a high rate (an agent: its
-    measurement and its neighbours' shares, 1 500 samples a second): a blocking `get` wakes on
-    a futex, where an asyncio loop pays a self-pipe write, an epoll wake-up and a pipe read per
-    sample. The Zenoh callback only copies the sample and puts it; the consumer publishes from
-    its own thread, never from a callback. Items: ``(tag, Received)`` for data, ``(tag,
-    (key, alive))`` for liveliness changes.
-    """
-
-    def __init__(self, max_pending: int = DEFAULT_MAX_PENDING) -> None:
-        import queue
-
-        self._queue: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self._empty = queue.Empty
-        self._max_pending = max_pending
-        self._subscribers: list[Any] = []
-        self.closed = False
-        self.dropped: Counter[str] = Counter()
-
-    def subscribe(self, session: zenoh.Session, key_expr: str, tag: str) -> None:
-        put, put_kind, time_ns = self._put, zenoh.SampleKind.PUT, time.time_ns
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                if sample.kind == put_kind:
-                    put(tag, Received(str(sample.key_expr), sample.payload.to_bytes(), time_ns()))
-            except Exception:
-                self.dropped["hand-off error"] += 1
-
-        self._subscribers.append(session.declare_subscriber(key_expr, on_sample))
-
-    def watch_alive(self, session: zenoh.Session, key_expr: str, tag: str) -> None:
-        put, put_kind = self._put, zenoh.SampleKind.PUT
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                put(tag, (str(sample.key_expr), sample.kind == put_kind))
-            except Exception:
-                self.dropped["hand-off error"] += 1
-
-        self._subscribers.append(session.liveliness().declare_subscriber(
-            key_expr, on_sample, history=True))
-
-    def _put(self, tag: str, item: Any) -> None:
-        if self.closed:
-            self.dropped["closed"] += 1
-        elif self._queue.qsize() >= self._max_pending:
-            self.dropped["backlog full"] += 1
-        else:
-            self._queue.put((tag, item))
-
-    def get(self, timeout: float | None) -> tuple[str, Any] | None:
-        """The next item, or None after `timeout` seconds (consumer thread only)."""
-        try:
-            return self._queue.get(timeout=timeout) if timeout is None or timeout > 0 \
-                else self._queue.get_nowait()
-        except self._empty:
-            return None
-
-    def close(self) -> None:
-        self.closed = True
-        for sub in self._subscribers:
-            with contextlib.suppress(zenoh.ZError):
-                sub.undeclare()
-        self._subscribers.clear()
 
 
 class Publisher:

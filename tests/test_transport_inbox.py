@@ -1,0 +1,142 @@
+"""The one-consumer-thread inbox (`transport.inbox`): loud and quiet subscriptions, on a real
+router on loopback."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+import zenoh
+
+from transport.bridge import Publisher, Received
+from transport.inbox import ThreadInbox
+from transport.session import open_session, peer_config, wait_for_router
+
+TIMEOUT_S = 15.0  # generous: only reached when something is broken
+NS = "test-inbox"
+
+
+@pytest.fixture
+def peers(router_endpoint: str) -> Iterator[Callable[[], zenoh.Session]]:
+    sessions: list[zenoh.Session] = []
+
+    def _open() -> zenoh.Session:
+        session = open_session(peer_config([router_endpoint]))
+        sessions.append(session)
+        assert wait_for_router(session, TIMEOUT_S)
+        return session
+
+    yield _open
+    for session in sessions:
+        session.close()
+
+
+def matched(*pubs: Publisher) -> None:
+    deadline = time.monotonic() + TIMEOUT_S
+    while not all(p.matched for p in pubs):
+        assert time.monotonic() < deadline, "subscriber never matched"
+        time.sleep(0.01)
+
+
+def drain(inbox: ThreadInbox, n: int, **kw: bool) -> list[tuple[str, object]]:
+    out = []
+    deadline = time.monotonic() + TIMEOUT_S
+    while len(out) < n:
+        assert time.monotonic() < deadline, f"got {len(out)} of {n} items"
+        item = inbox.get(0.05, **kw)
+        if item is not None:
+            out.append(item)
+    return out
+
+
+@pytest.fixture
+def wired(peers: Callable[[], zenoh.Session]) -> Iterator[tuple[ThreadInbox, Publisher, Publisher]]:
+    """An inbox with a loud key and a quiet key, and a publisher for each on another peer."""
+    inbox = ThreadInbox()
+    sub_session, pub_session = peers(), peers()
+    inbox.subscribe(sub_session, f"{NS}/loud", "loud")
+    inbox.subscribe(sub_session, f"{NS}/quiet", "quiet", quiet=True)
+    loud = Publisher(pub_session, f"{NS}/loud", "stop")
+    quiet = Publisher(pub_session, f"{NS}/quiet", "stop")
+    matched(loud, quiet)
+    yield inbox, loud, quiet
+    inbox.close()
+    loud.close()
+    quiet.close()
+
+
+def stop(reason: str) -> dict[str, object]:
+    return {"v": 1, "reason": reason}
+
+
+def test_every_sample_comes_out_with_its_tag_and_payload(wired) -> None:
+    inbox, loud, quiet = wired
+    for n in range(5):
+        loud.put(stop(f"l{n}"))
+        quiet.put(stop(f"q{n}"))
+    items = drain(inbox, 10)
+    tags = [tag for tag, _ in items]
+    assert tags.count("loud") == 5 and tags.count("quiet") == 5
+    assert all(isinstance(r, Received) and r.rx_ns > 0 for _, r in items)
+    # Each kind keeps its own order.
+    for tag in ("loud", "quiet"):
+        payloads = [r.payload for t, r in items if t == tag]
+        assert payloads == sorted(payloads)
+
+
+def test_a_quiet_sample_does_not_end_a_plain_wait(wired) -> None:
+    inbox, _, quiet = wired
+    quiet.put(stop("q"))
+    time.sleep(0.2)  # it has arrived (loopback) and waits in the side queue
+    item = inbox.get(0.5)
+    assert item is not None and item[0] == "quiet"  # already there: no wait at all
+    threading.Timer(0.05, quiet.put, args=(stop("later"),)).start()
+    t0 = time.monotonic()
+    item = inbox.get(1.0)  # nobody wakes us: the whole timeout passes, then it is handed out
+    assert time.monotonic() - t0 >= 0.95
+    assert item is not None and item[0] == "quiet"
+
+
+def test_a_quiet_sample_ends_the_wait_when_asked_to(wired) -> None:
+    inbox, _, quiet = wired
+    threading.Timer(0.05, quiet.put, args=(stop("q"),)).start()
+    t0 = time.monotonic()
+    item = inbox.get(TIMEOUT_S, quiet_wakes=True)
+    assert item is not None and item[0] == "quiet"
+    assert time.monotonic() - t0 < TIMEOUT_S / 2  # woken by the sample, not by the timeout
+
+
+def test_quiet_samples_waiting_come_out_before_the_loud_one_that_woke_us(wired) -> None:
+    inbox, loud, quiet = wired
+    quiet.put(stop("q1"))
+    quiet.put(stop("q2"))
+    time.sleep(0.2)
+    loud.put(stop("l"))
+    time.sleep(0.2)
+    assert [tag for tag, _ in drain(inbox, 3)] == ["quiet", "quiet", "loud"]
+    assert inbox.get(0) is None
+
+
+def test_backlog_and_closed_inbox_drop_and_count(peers: Callable[[], zenoh.Session]) -> None:
+    inbox = ThreadInbox(max_pending=3)
+    sub_session, pub_session = peers(), peers()
+    inbox.subscribe(sub_session, f"{NS}/b/loud", "loud")
+    inbox.subscribe(sub_session, f"{NS}/b/quiet", "quiet", quiet=True)
+    loud = Publisher(pub_session, f"{NS}/b/loud", "stop")
+    quiet = Publisher(pub_session, f"{NS}/b/quiet", "stop")
+    matched(loud, quiet)
+    for n in range(3):
+        loud.put(stop(f"l{n}"))
+        quiet.put(stop(f"q{n}"))
+    deadline = time.monotonic() + TIMEOUT_S
+    while inbox.dropped["backlog full"] < 3:
+        assert time.monotonic() < deadline, dict(inbox.dropped)
+        time.sleep(0.01)
+    assert len(drain(inbox, 3)) == 3 and inbox.get(0) is None
+    inbox.close()
+    loud.put(stop("after close"))  # the subscriber is undeclared: nothing arrives, nothing breaks
+    assert inbox.get(0.1) is None
+    loud.close()
+    quiet.close()
