@@ -334,7 +334,7 @@ class Supervisor:
         return {"config": self.config_record(), "ticks": ticks, "agents": agents,
                 "links": dict(sorted(links.items())), "stops": st.stops,
                 "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
-                                                    "fault", "cpu_s", "esc_commands")},
+                                                    "fault", "cpu_s", "esc_commands", "realtime")},
                 "failed": self.failed, "supervisor_rejected": self.rejects.total,
                 "supervisor_cpu_s": time.process_time()}
 

@@ -39,7 +39,10 @@ def fast_config(**safety: float) -> RigConfig:
     cfg = load_rig_config(EMULATED_TOML)
     settings = {"ramp_up_s": 0.2, "ramp_down_s": 0.25, "command_timeout_s": 0.5,
                 "mocap_timeout_s": 0.4, "servo_timeout_s": 1.0, **safety}
-    return dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, **settings))
+    # No real-time scheduling here: it would make the test process (with the emulated
+    # devices' threads in it) SCHED_FIFO; `test_realtime_*` covers it.
+    return dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, **settings),
+                               esc=dataclasses.replace(cfg.esc, realtime_priority=0))
 
 
 @pytest.fixture

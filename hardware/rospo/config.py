@@ -16,6 +16,9 @@ order of per-turret keys is the agent order, agent 1 first)::
     motors        [int]            ESC motor id (1-8) driving agent 1, 2, ...; their   [1, 2, 3, 4]
                                    count is the number of agents
     motor_data_hz float            motor-data stream rate ("M" frames), 10-500 Hz      100
+    realtime_priority int          SCHED_FIFO priority (1-99) of the hardware process  0
+                                   for the 1 kHz command tick (hardware/realtime.py);
+                                   0 = normal scheduling
 
     [servo]                        the Arduino (deploy/arduino/rospo_servo)          required
     port          str              serial device; "emulated" as above                 required
@@ -76,6 +79,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,9 +90,9 @@ from hardware.rospo import servo_protocol as sp
 from hardware.rospo import tk3
 from hardware.rospo.mocap import MocapConfig
 
-try:
+if sys.version_info >= (3, 11):
     import tomllib
-except ImportError:  # Python 3.10
+else:  # Python 3.10
     import tomli as tomllib
 
 EMULATED_PORT = "emulated"
@@ -110,6 +114,7 @@ class EscSettings:
     baud: int | Literal["auto"] = 500_000
     motors: tuple[int, ...] = (1, 2, 3, 4)
     motor_data_hz: float = 100.0
+    realtime_priority: int = 0
 
 
 @dataclass(frozen=True)
@@ -459,7 +464,8 @@ def _esc(sec: _Section) -> EscSettings:
         raise sec.error("motors", f"at most {sp.SERVOS} agents (one servo channel each), "
                                   f"got {len(motors)}")
     rate = sec.number("motor_data_hz", 100.0, lo=10.0, hi=500.0)
-    return EscSettings(port, baud, motors, rate)
+    priority = sec.integer("realtime_priority", 0, lo=0, hi=99)
+    return EscSettings(port, baud, motors, rate, priority)
 
 
 def _platform(sec: _Section, n: int) -> PlatformSettings:
@@ -619,7 +625,7 @@ def rig_config_to_toml(config: RigConfig) -> str:
                           config.safety, config.emulate)
     sections: dict[str, dict[str, object]] = {
         "esc": {"port": e.port, "baud": e.baud, "motors": e.motors,
-                "motor_data_hz": e.motor_data_hz},
+                "motor_data_hz": e.motor_data_hz, "realtime_priority": e.realtime_priority},
         "servo": {"port": s.port, "baud": s.baud, "channels": s.channels,
                   "zero_offsets_deg": _degrees(s.zero_offsets_rad),
                   "limits_deg": tuple(_degrees(lim) for lim in s.limits_rad)},

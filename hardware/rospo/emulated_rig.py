@@ -23,15 +23,19 @@ How the endpoints are resolved (``deploy/rig/emulated.toml``): ``port = "emulate
 (a fixed UDP port, or a pty path is refused: the devices always get new ptys).
 :attr:`EmulatedRig.config` is the configuration with those values filled in.
 
-Use from Python: ``rig = start_emulated_rig(config)`` (threads: one per pty, one for Motive and
-the physics; returns when everything listens), ``rig.config`` for the backend, ``rig.close()``.
-:class:`~hardware.rospo.rig.RospoRig` does this by itself when its configuration still says
-"emulated". From a shell::
+Use from Python: ``rig = start_emulated_rig(config)`` (threads of the calling process: one per
+pty, one for Motive and the physics; returns when everything listens), ``rig.config`` for the
+backend, ``rig.close()`` — what the tests do, to reach into the device models.
+:class:`~hardware.rospo.rig.RospoRig`, when its configuration still says "emulated", runs the
+command below in a process of its own instead (`hardware.rospo.emulated_process`). From a shell::
 
     python -m hardware.rospo.emulated_rig --config deploy/rig/emulated.toml [--write-config F]
+        [--truth-to HOST:PORT] [--exit-with-parent]
 
 prints the endpoints (and writes the resolved configuration for another process, e.g.
-``agents hardware --rig rospo --rig-config F``), then runs until SIGINT/SIGTERM.
+``agents hardware --rig rospo --rig-config F``), then runs until SIGINT/SIGTERM. This is how
+:class:`~hardware.rospo.rig.RospoRig` runs it (`hardware.rospo.emulated_process`), with the
+exact truth sent back over loopback UDP (`hardware.rospo.truth_link`).
 
 The physics steps at 1 kHz of wall-clock time (exactly to each frame's time, so the poses carry
 no timing jitter of their own; behind time, in at most :data:`MAX_SUBSTEPS` longer steps);
@@ -46,7 +50,9 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -69,6 +75,7 @@ from hardware.rospo.emulated_devices import (
     run_on_pty,
 )
 from hardware.rospo.emulated_motive import EmulatedMotive, EmulatorConfig
+from hardware.rospo.truth_link import encode_truth
 from hardware.sim.load import LoadParams, Truth
 from hardware.sim.platform import PlatformPhysics, PlatformProfile
 
@@ -190,16 +197,20 @@ class EmulatedRig:
         with self.lock:
             return self.physics.truth()
 
+    def snapshot(self) -> tuple[float | None, Truth]:
+        """The physics' latest state and the ``time.monotonic()`` instant it describes (None
+        before the physics started)."""
+        with self.lock:
+            truth = self.physics.truth()
+            origin = self._physics_t0
+        return (None if origin is None else origin + truth.t), truth
+
     def truth_at(self, when: float) -> Truth:
         """The platform's state at ``time.monotonic()`` instant ``when``: the physics runs
         behind the clock by up to a step (and a busy thread), so its latest state is carried
         to that instant (:meth:`Truth.advanced`)."""
-        with self.lock:
-            truth = self.physics.truth()
-            origin = self._physics_t0
-        if origin is None:
-            return truth
-        return truth.advanced(when - (origin + truth.t))
+        at, truth = self.snapshot()
+        return truth if at is None else truth.advanced(when - at)
 
     def platform_yaw(self) -> float:
         with self.lock:
@@ -404,6 +415,40 @@ def start_emulated_rig(config: RigConfig) -> EmulatedRig:
 
 # -------------------------------------------------------------------------------- command line
 
+TRUTH_PERIOD_S = 0.002
+"""Truth snapshots to another process every 2 ms: the receiver carries the newest to its tick's
+instant (:meth:`Truth.advanced`, exact for rates, first order over at most ~2 ms for positions)."""
+
+
+def _udp_address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+class _TruthSender:
+    """The emulated platform's state as truth datagrams (best effort: a full socket buffer or
+    an absent receiver loses a snapshot, the next one supersedes it)."""
+
+    def __init__(self, rig: EmulatedRig, address: tuple[str, int]) -> None:
+        self._rig = rig
+        self._address = address
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        self.failed = 0
+
+    def send(self) -> None:
+        at, truth = self._rig.snapshot()
+        if at is None:
+            return
+        try:
+            self._sock.sendto(encode_truth(at, truth), self._address)
+        except OSError as exc:
+            self.failed += 1
+            if self.failed == 1:
+                log.warning("truth datagram to %s:%d not sent: %s", *self._address, exc)
+
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m hardware.rospo.emulated_rig --config FILE [--write-config OUT]``."""
@@ -416,8 +461,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="write the configuration with the resolved endpoints to OUT")
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds (default: run until interrupted)")
+    parser.add_argument("--truth-to", metavar="HOST:PORT", type=_udp_address,
+                        help="send the platform's exact state, every 2 ms, as UDP datagrams "
+                             "(hardware/rospo/truth_link.py) to HOST:PORT")
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop when the process that started this one is gone")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
+    parent = os.getppid()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -444,9 +495,15 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             print(f"config: {args.write_config}", flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
-        while not done.wait(0.2):
+        sender = _TruthSender(rig, args.truth_to) if args.truth_to else None
+        while not done.wait(TRUTH_PERIOD_S if sender else 0.2):
             if deadline is not None and time.monotonic() >= deadline:
                 break
+            if args.exit_with_parent and os.getppid() != parent:
+                log.warning("the parent process is gone: stopping")
+                break
+            if sender is not None:
+                sender.send()
     finally:
         rig.close()
         for sig, handler in previous.items():

@@ -77,6 +77,7 @@ from hardware.pose_velocity import (
     point_velocity,
     predict_rigid,
 )
+from hardware.realtime import enter_realtime, leave_realtime
 from hardware.rospo import esc_protocol as ep
 from hardware.rospo import servo_protocol as sp
 from hardware.rospo import tk3
@@ -93,6 +94,7 @@ from hardware.rospo.natnet import ModelDefinitions
 from hardware.rospo.servo import ServoDriver, ServoLinkError
 
 if TYPE_CHECKING:
+    from hardware.rospo.emulated_process import EmulatedRigProcess
     from hardware.rospo.emulated_rig import EmulatedRig
 
 log = logging.getLogger(__name__)
@@ -127,7 +129,7 @@ class RospoRig:
     """The ``RigBackend`` of the real rig. Build it with :meth:`from_config`."""
 
     def __init__(self, config: RigConfig, agents: Sequence[int], *, arm: bool = False,
-                 emulated: EmulatedRig | None = None) -> None:
+                 emulated: EmulatedRig | EmulatedRigProcess | None = None) -> None:
         agents = tuple(agents)
         if len(agents) != config.n_agents:
             raise RigConfigError(f"{config.source}: [esc] motors: {config.n_agents} motors for "
@@ -137,6 +139,7 @@ class RospoRig:
         self.arm_requested = bool(arm)
         self._emulated = emulated
         self._owns_emulated = False
+        self.realtime: str | None = None  # what enter_realtime did, if it was asked to
         p = config.platform
         self.models = tuple(
             forces.ThrustModel(k_w=p.thrust_coefficient, speed_min_hz=p.speed_limits_hz[0],
@@ -196,7 +199,7 @@ class RospoRig:
         return self._rejections.counts
 
     @property
-    def emulated(self) -> EmulatedRig | None:
+    def emulated(self) -> EmulatedRig | EmulatedRigProcess | None:
         """The emulated rig the backend runs against (its own or the one given), if any."""
         return self._emulated
 
@@ -229,11 +232,15 @@ class RospoRig:
         try:
             if cfg.needs_emulated_devices():
                 if self._emulated is None:
-                    from hardware.rospo.emulated_rig import start_emulated_rig
+                    from hardware.rospo.emulated_process import start_emulated_process
 
-                    self._emulated = await asyncio.to_thread(start_emulated_rig, cfg)
+                    self._emulated = await asyncio.to_thread(start_emulated_process, cfg)
                     self._owns_emulated = True
                 cfg = self.config = self._emulated.config
+            if cfg.esc.realtime_priority:
+                # after the emulator child (it must not inherit it), before the ESC driver's
+                # threads (they must)
+                self.realtime = enter_realtime(cfg.esc.realtime_priority)
             await self._open_devices(cfg)
         except BaseException:
             await self._close_all()
@@ -307,6 +314,8 @@ class RospoRig:
                 await close()
             except Exception:  # one failing close must not leave the others open
                 log.exception("closing the %s failed", name)
+        if self.realtime is not None and self.realtime.startswith("SCHED_FIFO"):
+            leave_realtime()
 
     async def stop(self, reason: str) -> None:
         """Stop the motors now (``x`` written before anything else) and keep ``reason``."""
@@ -375,7 +384,10 @@ class RospoRig:
             self._drive(loop_now)
         meas = {a: self._measure(i, a, loop_now) for i, a in enumerate(self.agents)}
         # against an emulated rig the truth is its physics (exact), else the mocap state
-        truth = emulated.truth_at(loop_now).as_message() if emulated is not None else mocap
+        exact = emulated.truth_at(loop_now) if emulated is not None else None
+        if exact is None and mocap is None:  # no datagram from the emulator process yet
+            mocap = self._mocap_state(loop_now)
+        truth = exact.as_message() if exact is not None else mocap
         return RigTick(k, t, meas, truth, self._status(loop_now))
 
     def _check_safety(self, loop_now: float) -> None:
@@ -642,6 +654,7 @@ class RospoRig:
             "rig": RIG_NAME,
             "phase": esc.phase.value if esc is not None else "closed",
             "tracked": tracked,
+            "realtime": self.realtime,
             # the 1 kHz command metronome: periods, late ones (> 1.5 ms), the longest (ms)
             "esc_commands": ({"periods": esc.tick_stats.periods, "late": esc.tick_stats.late,
                               "max_ms": 1e3 * esc.tick_stats.max_interval_s}
