@@ -40,7 +40,10 @@ class ManagedProcess:
     _log_fh: object = None
 
     def start(self) -> None:
-        env = dict(os.environ, **{PARENT_ENV: str(os.getpid())})
+        # PYTHONSAFEPATH (3.11+): `python -m` must not put the working directory first on the
+        # path, or a run started from a checkout would import its .py files instead of the
+        # installed, compiled estimator (setup.py).
+        env = dict(os.environ, **{PARENT_ENV: str(os.getpid()), "PYTHONSAFEPATH": "1"})
         out = subprocess.DEVNULL
         if self.log_path is not None:
             env.setdefault("ROSPO_LOG", "INFO")

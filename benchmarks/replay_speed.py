@@ -6,11 +6,16 @@ Prints (1) the end-to-end time of the CLI on a 60 s measurement CSV — start-up
 estimate writing included — (2) the estimator-only rate of the replay engine, and (3) microseconds
 per agent-step for each stage, measured by timing the stage functions inside a replay (the timing
 overhead of the probes, measured on an empty probe, is subtracted).
+
+(1) and (2) run the installed build: mypyc-compiled after `pip install .` (setup.py), else pure
+Python. Compiled code calls the stages directly, past any probe, so (3) always runs the checkout's
+.py files (a child process with PYTHONPATH on the checkout), and also gives their engine rate.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -91,27 +96,47 @@ def probe_costs(ticks: list, topo: object) -> dict[str, float]:
             for label, _, _ in STAGES}
 
 
+ROOT = Path(__file__).resolve().parents[1]
+COMPILED = not agent_mod.__file__.endswith(".py")
+
+
+def engine_rate(ticks: list, topo: object) -> float:
+    """Best of three: seconds for one replay of `ticks`."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        replay(ticks, topo, preset("default"))  # type: ignore[arg-type]
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--noise", type=float, default=0.005)
+    ap.add_argument("--stages", action="store_true", help="only the per-stage costs (pure Python)")
     args = ap.parse_args()
+    if COMPILED and args.stages:
+        raise SystemExit("--stages needs the .py modules (PYTHONPATH=<checkout>)")
+    build = "compiled (mypyc)" if COMPILED else "pure Python"
 
-    elapsed, rows = cli_run(args.seconds, args.noise)
-    print(f"agents replay, {args.seconds:g} s x 4 agents ({rows} estimate rows written): "
-          f"{elapsed:.2f} s end to end = {rows / elapsed:,.0f} agent-steps/s")
+    if not args.stages:
+        elapsed, rows = cli_run(args.seconds, args.noise)
+        print(f"agents replay ({build}), {args.seconds:g} s x 4 agents ({rows} estimate rows "
+              f"written): {elapsed:.2f} s end to end = {rows / elapsed:,.0f} agent-steps/s")
 
     topo = load_topology("line4")
     run = simulate_load(LoadParams.rospo(), topo.agents, duration_s=args.seconds, rate_hz=500,
                         vel_noise_std=args.noise, seed=1)
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        replay(run.ticks, topo, preset("default"))
-        best = min(best, time.perf_counter() - t0)
     steps = len(run.ticks) * topo.n
-    print(f"replay engine (estimators + in-process network, no I/O): {steps / best:,.0f} "
-          f"agent-steps/s = {best / steps * 1e6:.1f} us per agent-step")
+    best = engine_rate(run.ticks, topo)
+    print(f"replay engine ({build}; estimators + in-process network, no I/O): "
+          f"{steps / best:,.0f} agent-steps/s = {best / steps * 1e6:.1f} us per agent-step")
+    if COMPILED:
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        subprocess.run([sys.executable, __file__, "--stages", "--seconds", str(args.seconds),
+                        "--noise", str(args.noise)], env=env, check=True)
+        return
 
     costs = probe_costs(run.ticks, topo)
     print("\ncost per agent-step, by stage (µs; probe overhead subtracted):")

@@ -105,11 +105,14 @@ fi
 say "rospo-agents from $SRC -> $VENV ($ARCH)"
 
 # 1. packages ----------------------------------------------------------------------------------
-PACKAGES=(python3 python3-venv python3-pip python3-dev python3-numpy udev ca-certificates)
+# build-essential + python3-dev: `pip install` compiles the estimator with mypyc (setup.py; it
+# falls back to pure Python, 2.4x slower, without a compiler)
+PACKAGES=(python3 python3-venv python3-pip python3-dev build-essential python3-numpy udev
+          ca-certificates)
 if [[ "$ARCH" == armhf ]]; then
     # no armhf wheels on PyPI for these: the distribution's builds, and what a source build of a
     # newer one needs if pip insists
-    PACKAGES+=(python3-matplotlib build-essential gfortran libopenblas-dev pkg-config)
+    PACKAGES+=(python3-matplotlib gfortran libopenblas-dev pkg-config)
 fi
 say "apt packages: ${PACKAGES[*]}"
 run apt-get update

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from topologies.generators import from_generator
 from topologies.graph import Topology, TopologyError
 
-try:
+if sys.version_info >= (3, 11):
     import tomllib
-except ImportError:  # Python 3.10
+else:  # Python 3.10
     import tomli as tomllib
 
 SHIPPED_DIR = Path(__file__).resolve().parent

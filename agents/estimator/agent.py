@@ -21,6 +21,7 @@ import math
 from collections import Counter, deque
 from collections.abc import Iterable, Sequence
 from operator import attrgetter
+from typing import cast
 
 from agents.estimator.centroid import CentroidBalance, centroid_step
 from agents.estimator.config import EstimatorConfig
@@ -229,7 +230,7 @@ class AgentEstimator:
 
         # Stages 7-8: dynamic average consensus of (f_i, η_i), η_i = ẑ_i⊥ᵀ f_i + τ_i.
         f = meas.f
-        r = (f[0], f[1], -z[1] * f[0] + z[0] * f[1] + meas.tau)
+        r: tuple[float, ...] = (f[0], f[1], -z[1] * f[0] + z[0] * f[1] + meas.tau)
         if cfg.centroid_anchor:
             r = (*r, meas.vel[0], meas.vel[1])  # v_G = mean v_i for the centroid's anchor
         cons = self.consensus
@@ -398,7 +399,7 @@ class AgentEstimator:
         if mine is None and theirs is None:
             return None
         mx, my = mine if mine is not None else ZERO
-        tx, ty = theirs if theirs is not None else ZERO  # type: ignore[misc]
+        tx, ty = cast(Vec2, theirs) if theirs is not None else ZERO
         anti = (0.5 * (mx - tx), 0.5 * (my - ty))
         if self.cfg.rotation_compensation and t != view.t:
             anti = rotate(anti, self.edges[j].turn_rate * (t - view.t))

@@ -8,8 +8,10 @@ stays fixed (ALGORITHM.md, stage 9).
 
 from __future__ import annotations
 
+import copyreg
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -189,6 +191,14 @@ class EstimatorConfig:
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
 
+
+def _reduce_frozen(obj: Any) -> tuple[Any, tuple[Any, ...]]:
+    """Pickle/copy a frozen dataclass through its constructor (compiled with mypyc, these classes
+    have no __dict__ and the default reduction's setattr hits the frozen guard)."""
+    return type(obj), tuple(getattr(obj, f.name) for f in fields(obj))
+
+
+copyreg.pickle(EstimatorConfig, _reduce_frozen)
 
 DEFAULT = EstimatorConfig()
 

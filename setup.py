@@ -1,0 +1,43 @@
+"""Build hook: compile the estimator and the in-process network with mypyc (metadata stays in
+pyproject.toml; this only adds extension modules).
+
+The same type-annotated Python, compiled to C: replay runs ~2.4x faster, with byte-identical
+output (tests/test_compiled_build.py). The .py files ship too, and Python uses them wherever the
+compiled modules are missing, so the build falls back to pure Python, with a warning, when
+mypyc or a C compiler is not there. It is skipped on purpose for editable installs (a compiled
+module next to its source would shadow every edit) and with ROSPO_PURE_PYTHON=1.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from glob import glob
+
+from setuptools import setup
+
+HOT = [*sorted(glob("agents/estimator/*.py")), "transport/network.py"]
+
+
+def compiled_extensions() -> list:
+    if os.environ.get("ROSPO_PURE_PYTHON") == "1":
+        print("rospo-agents: ROSPO_PURE_PYTHON=1, building pure Python", file=sys.stderr)
+        return []
+    if "editable_wheel" in sys.argv:
+        print("rospo-agents: editable install, building pure Python", file=sys.stderr)
+        return []
+    try:
+        from mypyc.build import mypycify
+
+        # numpy, zenoh and msgpack ship no type stubs: calls into them stay dynamic
+        extensions = mypycify(["--ignore-missing-imports", *HOT], opt_level="3")
+    except (Exception, SystemExit) as exc:  # no mypy, or a type error (mypy exits)
+        print(f"rospo-agents: WARNING: not compiling the estimator ({exc}); pure Python, "
+              f"~2.4x slower replay", file=sys.stderr)
+        return []
+    for ext in extensions:
+        ext.optional = True  # no C compiler: install the pure-Python modules instead
+    return extensions
+
+
+setup(ext_modules=compiled_extensions())
