@@ -12,25 +12,9 @@ import zenoh
 
 from transport.bridge import Publisher, Received
 from transport.inbox import ThreadInbox
-from transport.session import open_session, peer_config, wait_for_router
 
 TIMEOUT_S = 15.0  # generous: only reached when something is broken
 NS = "test-inbox"
-
-
-@pytest.fixture
-def peers(router_endpoint: str) -> Iterator[Callable[[], zenoh.Session]]:
-    sessions: list[zenoh.Session] = []
-
-    def _open() -> zenoh.Session:
-        session = open_session(peer_config([router_endpoint]))
-        sessions.append(session)
-        assert wait_for_router(session, TIMEOUT_S)
-        return session
-
-    yield _open
-    for session in sessions:
-        session.close()
 
 
 def matched(*pubs: Publisher) -> None:
@@ -51,16 +35,23 @@ def drain(inbox: ThreadInbox, n: int, **kw: bool) -> list[tuple[str, object]]:
     return out
 
 
-@pytest.fixture
-def wired(peers: Callable[[], zenoh.Session]) -> Iterator[tuple[ThreadInbox, Publisher, Publisher]]:
+def wire(open_peer: Callable[[], zenoh.Session], prefix: str,
+         **inbox_options: int) -> tuple[ThreadInbox, Publisher, Publisher]:
     """An inbox with a loud key and a quiet key, and a publisher for each on another peer."""
-    inbox = ThreadInbox()
-    sub_session, pub_session = peers(), peers()
-    inbox.subscribe(sub_session, f"{NS}/loud", "loud")
-    inbox.subscribe(sub_session, f"{NS}/quiet", "quiet", quiet=True)
-    loud = Publisher(pub_session, f"{NS}/loud", "stop")
-    quiet = Publisher(pub_session, f"{NS}/quiet", "stop")
+    inbox = ThreadInbox(**inbox_options)
+    sub_session, pub_session = open_peer(), open_peer()
+    inbox.subscribe(sub_session, f"{prefix}/loud", "loud")
+    inbox.subscribe(sub_session, f"{prefix}/quiet", "quiet", quiet=True)
+    loud = Publisher(pub_session, f"{prefix}/loud", "stop")
+    quiet = Publisher(pub_session, f"{prefix}/quiet", "stop")
     matched(loud, quiet)
+    return inbox, loud, quiet
+
+
+@pytest.fixture
+def wired(open_peer: Callable[[], zenoh.Session]
+          ) -> Iterator[tuple[ThreadInbox, Publisher, Publisher]]:
+    inbox, loud, quiet = wire(open_peer, NS)
     yield inbox, loud, quiet
     inbox.close()
     loud.close()
@@ -119,14 +110,8 @@ def test_quiet_samples_waiting_come_out_before_the_loud_one_that_woke_us(wired) 
     assert inbox.get(0) is None
 
 
-def test_backlog_and_closed_inbox_drop_and_count(peers: Callable[[], zenoh.Session]) -> None:
-    inbox = ThreadInbox(max_pending=3)
-    sub_session, pub_session = peers(), peers()
-    inbox.subscribe(sub_session, f"{NS}/b/loud", "loud")
-    inbox.subscribe(sub_session, f"{NS}/b/quiet", "quiet", quiet=True)
-    loud = Publisher(pub_session, f"{NS}/b/loud", "stop")
-    quiet = Publisher(pub_session, f"{NS}/b/quiet", "stop")
-    matched(loud, quiet)
+def test_backlog_and_closed_inbox_drop_and_count(open_peer: Callable[[], zenoh.Session]) -> None:
+    inbox, loud, quiet = wire(open_peer, f"{NS}/b", max_pending=3)
     for n in range(3):
         loud.put(stop(f"l{n}"))
         quiet.put(stop(f"q{n}"))

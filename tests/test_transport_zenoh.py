@@ -10,10 +10,9 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import pytest
-import zenoh
 
 from transport import codec, keys
 from transport.bridge import (
@@ -35,21 +34,6 @@ from transport.session import (
 
 NS = "test-transport"
 TIMEOUT_S = 15.0  # generous: only reached when something is broken
-
-
-@pytest.fixture
-def open_peer(router_endpoint: str) -> Iterator[Callable[[], zenoh.Session]]:
-    sessions: list[zenoh.Session] = []
-
-    def _open() -> zenoh.Session:
-        session = open_session(peer_config([router_endpoint]))
-        sessions.append(session)
-        assert wait_for_router(session, TIMEOUT_S)
-        return session
-
-    yield _open
-    for session in sessions:
-        session.close()
 
 
 async def wait_until(predicate: Callable[[], bool], what: str) -> None:
