@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterator
 import pytest
 import zenoh
 
+from transport import codec
 from transport.bridge import Publisher, Received
 from transport.inbox import ThreadInbox
 
@@ -110,16 +111,23 @@ def test_quiet_samples_waiting_come_out_before_the_loud_one_that_woke_us(wired) 
     assert inbox.get(0) is None
 
 
-def test_backlog_and_closed_inbox_drop_and_count(open_peer: Callable[[], zenoh.Session]) -> None:
+def test_backlog_and_closed_inbox_drop(open_peer: Callable[[], zenoh.Session]) -> None:
     inbox, loud, quiet = wire(open_peer, f"{NS}/b", max_pending=3)
-    for n in range(3):
+    for n in range(6):
         loud.put(stop(f"l{n}"))
         quiet.put(stop(f"q{n}"))
     deadline = time.monotonic() + TIMEOUT_S
-    while inbox.dropped["backlog full"] < 3:
+    while inbox.dropped["backlog full"] < 3:  # loud: the newest are refused, and counted
         assert time.monotonic() < deadline, dict(inbox.dropped)
         time.sleep(0.01)
-    assert len(drain(inbox, 3)) == 3 and inbox.get(0) is None
+    time.sleep(0.2)  # the quiet samples are in too
+    items = drain(inbox, 6)
+    assert inbox.get(0) is None
+    # quiet: the ring keeps the newest three
+    assert [r.payload for t, r in items if t == "quiet"] == \
+        [codec.encode("stop", stop(f"q{n}")) for n in (3, 4, 5)]
+    assert [r.payload for t, r in items if t == "loud"] == \
+        [codec.encode("stop", stop(f"l{n}")) for n in (0, 1, 2)]
     inbox.close()
     loud.put(stop("after close"))  # the subscriber is undeclared: nothing arrives, nothing breaks
     assert inbox.get(0.1) is None

@@ -4,16 +4,19 @@ For a process whose whole job is to react to a few topics at a high rate (an age
 measurement and its neighbours' shares, 1 500 samples a second). A blocking `get` wakes on a
 futex, where an asyncio loop pays a self-pipe write, an epoll wake-up and a pipe read per sample.
 
-Quiet subscriptions. Waking the consumer is most of what a sample costs it: the thread is
-scheduled in, takes the GIL from the callback thread, runs a few microseconds of Python and
-sleeps again. An agent needs its neighbours' shares only when it steps, on its next measurement,
-so their samples can wait in a side queue without waking anyone — unless the consumer says it is
-waiting for them (`get(..., quiet_wakes=True)`: a measurement is held until the neighbours'
-previous shares are in). That turns three wake-ups per tick into one.
+Quiet subscriptions. Most of what a sample costs is waking threads: Zenoh's network thread
+hands it to a callback thread, which takes the GIL, runs our few microseconds of Python and
+wakes the consumer, which takes the GIL in turn. An agent needs its neighbours' shares only when
+it steps, on its next measurement, so a quiet subscription has no callback at all: Zenoh keeps
+its samples in a ring channel (the newest `max_pending`; older ones are dropped, uncounted) and
+the consumer takes them out with a non-blocking `try_recv` whenever it looks for work — and,
+while it waits for them (`get(..., quiet_wakes=True)`: a measurement is held until the
+neighbours' previous shares are in), every `POLL_S`. Per agent tick that is one wake-up and one
+callback instead of three of each.
 
-The Zenoh callbacks only copy the sample and queue it; the consumer publishes from its own
-thread, never from a callback. Keep the inbox referenced: Zenoh undeclares subscribers when they
-are garbage-collected.
+Loud subscriptions' callbacks only copy the sample and queue it; the consumer publishes from its
+own thread, never from a callback. Keep the inbox referenced: Zenoh undeclares subscribers when
+they are garbage-collected.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import contextlib
 import logging
 import queue
 import time
-from collections import Counter, deque
+from collections import Counter
 from typing import Any
 
 import zenoh
@@ -31,24 +34,22 @@ from transport.bridge import DEFAULT_MAX_PENDING, Received
 
 log = logging.getLogger(__name__)
 
-_WAKE = ("", None)  # a quiet sample arrived while the consumer was waiting for one
+POLL_S = 0.0002
+"""While the consumer waits for quiet samples, it looks for them this often (s)."""
 
 
 class ThreadInbox:
     """Samples of several subscriptions for one consumer thread.
 
     Items: ``(tag, Received)`` for data, ``(tag, (key, alive))`` for liveliness changes. Loud
-    items (the default) wake the consumer; quiet ones wake it only while it waits for them.
-    Both queues are FIFO; quiet items that are waiting when a loud one is taken come out first,
-    so the order between the two kinds is the arrival order up to one wake-up.
+    items (the default) wake the consumer; quiet ones are only looked for. Each subscription is
+    FIFO; quiet items waiting when a loud one is taken come out first, so the order between the
+    two kinds is the arrival order up to one wake-up.
     """
 
     def __init__(self, max_pending: int = DEFAULT_MAX_PENDING) -> None:
         self._loud: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self._quiet: deque[tuple[str, Any]] = deque()
-        # Set by the consumer while it blocks for quiet items. The producer appends then tests
-        # it; the consumer sets it then tests the queue: one of them always sees the other.
-        self._quiet_waiter = False
+        self._polled: list[tuple[str, Any]] = []  # (tag, subscriber with a ring channel)
         self._held: tuple[str, Any] | None = None  # a loud item taken while quiet ones waited
         self._max_pending = max_pending
         self._subscribers: list[Any] = []
@@ -58,7 +59,13 @@ class ThreadInbox:
     def subscribe(self, session: zenoh.Session, key_expr: str, tag: str, *,
                   quiet: bool = False) -> None:
         """Deliver the samples of `key_expr` as ``(tag, Received)``."""
-        put = self._put_quiet if quiet else self._put
+        if quiet:
+            ring = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(
+                self._max_pending))
+            self._subscribers.append(ring)
+            self._polled.append((tag, ring))
+            return
+        put = self._put
         put_kind, time_ns = zenoh.SampleKind.PUT, time.time_ns
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -88,7 +95,7 @@ class ThreadInbox:
         if self.closed:
             self.dropped["closed"] += 1
             return False
-        if self._loud.qsize() + len(self._quiet) >= self._max_pending:
+        if self._loud.qsize() >= self._max_pending:
             self.dropped["backlog full"] += 1
             return False
         return True
@@ -97,39 +104,46 @@ class ThreadInbox:
         if self._admit():
             self._loud.put((tag, item))
 
-    def _put_quiet(self, tag: str, item: Any) -> None:
-        if self._admit():
-            self._quiet.append((tag, item))
-            if self._quiet_waiter:
-                self._loud.put(_WAKE)
+    def _poll(self) -> tuple[str, Received] | None:
+        """The next quiet sample, if one is waiting (consumer thread)."""
+        for tag, ring in self._polled:
+            sample = ring.try_recv()
+            while sample is not None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    return tag, Received(str(sample.key_expr), sample.payload.to_bytes(),
+                                         time.time_ns())
+                sample = ring.try_recv()
+        return None
 
     def get(self, timeout: float | None, *, quiet_wakes: bool = False) -> tuple[str, Any] | None:
         """The next item, or None after `timeout` seconds (consumer thread only).
 
-        With `quiet_wakes`, a quiet item ends the wait too.
+        With `quiet_wakes`, a quiet item ends the wait too (looked for every `POLL_S`).
         """
-        quiet = self._quiet
-        if quiet:
-            return quiet.popleft()
+        quiet = self._poll()
+        if quiet is not None:
+            return quiet
         held, self._held = self._held, None
         if held is not None:
             return held
-        if quiet_wakes and (timeout is None or timeout > 0):
-            self._quiet_waiter = True
-            try:
-                if quiet:
-                    return quiet.popleft()
-                item = self._take(timeout)
-            finally:
-                self._quiet_waiter = False
+        if quiet_wakes and self._polled and (timeout is None or timeout > 0):
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while True:
+                step = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
+                item = self._take(max(step, 0.0))
+                if item is not None:
+                    break
+                quiet = self._poll()
+                if quiet is not None or (deadline is not None and
+                                         time.monotonic() >= deadline):
+                    return quiet
         else:
             item = self._take(timeout)
-        if item is _WAKE:
-            item = None
-        if quiet:
+        quiet = self._poll()
+        if quiet is not None:
             # Quiet items that came in while we slept arrived before `item` was taken.
             self._held = item
-            return quiet.popleft()
+            return quiet
         return item
 
     def _take(self, timeout: float | None) -> tuple[str, Any] | None:
@@ -146,3 +160,4 @@ class ThreadInbox:
             with contextlib.suppress(zenoh.ZError):
                 sub.undeclare()
         self._subscribers.clear()
+        self._polled.clear()
