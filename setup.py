@@ -1,11 +1,13 @@
-"""Build hook: compile the estimator and the in-process network with mypyc (metadata stays in
-pyproject.toml; this only adds extension modules).
+"""Build hook: compile the hot paths with mypyc (metadata stays in pyproject.toml; this only adds
+extension modules): the estimator and replay's in-process network, and an agent process's
+receive, step and publish path (inbox, codec, wire format, latency histogram, the process loop).
 
 The same type-annotated Python, compiled to C: replay runs ~2.4x faster, with byte-identical
-output (tests/test_compiled_build.py). The .py files ship too, and Python uses them wherever the
-compiled modules are missing, so the build falls back to pure Python, with a warning, when
-mypyc or a C compiler is not there. It is skipped on purpose for editable installs (a compiled
-module next to its source would shadow every edit) and with ROSPO_PURE_PYTHON=1.
+output (tests/test_compiled_build.py), and a live agent takes ~2 points of a core less. The .py
+files ship too, and Python uses them wherever the compiled modules are missing, so the build
+falls back to pure Python, with a warning, when mypyc or a C compiler is not there. It is
+skipped on purpose for editable installs (a compiled module next to its source would shadow
+every edit) and with ROSPO_PURE_PYTHON=1.
 """
 
 from __future__ import annotations
@@ -16,7 +18,11 @@ from glob import glob
 
 from setuptools import setup
 
-HOT = [*sorted(glob("agents/estimator/*.py")), "transport/network.py"]
+HOT = [*sorted(glob("agents/estimator/*.py")), "transport/network.py",
+       "agents/agent_process.py", "agents/wire.py", "agents/latency.py",
+       "transport/inbox.py", "transport/bridge.py", "transport/codec.py"]
+# Not transport/faults.py: compiled frozen dataclasses cannot be pickled (mypyc/mypyc#1213), and
+# a sweep started with the spawn method (macOS) pickles fault plans.
 
 
 def compiled_extensions() -> list:
