@@ -18,8 +18,8 @@ replay of its recorded measurements agree, and with faults on they see the same 
 One thread. Zenoh's callbacks queue every sample (`transport.inbox.ThreadInbox`) and the
 process's main thread takes them out, steps, and publishes — no event loop: at 1 500 samples a
 second an asyncio hand-off (self-pipe write, epoll wake-up, pipe read per sample) cost more CPU
-than the estimator itself. Shares are queued quietly: they wake the thread only while a
-measurement waits for them, so a tick costs one wake-up, not one per sample.
+than the estimator itself. Shares are not handed over at all: the agent polls them from Zenoh's
+ring channels when it steps, so a tick costs one wake-up (the measurement's), not three.
 
 Edges. A neighbour whose liveliness token disappears (crash) or whose shares stop arriving for
 `silence_s` while measurements keep coming (a frozen process) loses its edge at once; the
@@ -43,7 +43,7 @@ from typing import Any
 from agents.estimator import AgentEstimator, EstimatorConfig, preset
 from agents.estimator.messages import Share
 from agents.latency import LatencyHistogram
-from agents.processes import PARENT_ENV
+from agents.processes import supervisor_gone
 from agents.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
 from topologies import Topology
 from transport import keys
@@ -116,7 +116,6 @@ class AgentNode:
         self.last_health = 0.0
         self.stopped = False
         self.stop_reason = ""
-        self._parent = os.environ.get(PARENT_ENV)
 
     # -- wiring --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -159,7 +158,7 @@ class AgentNode:
                 self._silence_watchdog(now)
             if now >= next_parent:
                 next_parent = now + 0.5
-                if self._parent and os.getppid() != int(self._parent):
+                if supervisor_gone():
                     self.stop("supervisor gone")
 
     def _dispatch(self, tag: str, item: Any) -> None:

@@ -25,6 +25,15 @@ log = logging.getLogger(__name__)
 PARENT_ENV = "ROSPO_PARENT_PID"
 
 
+def supervisor_gone() -> bool:
+    """In a child of `agents up`: whether its supervisor (ROSPO_PARENT_PID) has died, i.e. the
+    child has been reparented. Always False outside `agents up`."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent:
+        return False
+    return os.getppid() != int(parent)
+
+
 @dataclass
 class ManagedProcess:
     """One child: its command, its current Popen, its restart history."""

@@ -50,6 +50,7 @@ from typing import Any
 
 import zenoh
 
+from agents.processes import PARENT_ENV, supervisor_gone
 from hardware.backend import RigBackend, RigTick
 from hardware.ticker import PeriodicThread
 from transport import codec, keys
@@ -476,16 +477,13 @@ async def run_hardware(opts: HardwareOptions) -> int:
 
 
 async def _watch_parent(run: _Run) -> None:
-    """Under `agents up` (ROSPO_PARENT_PID set): stop the rig if the supervisor dies, so no
-    orphan keeps the motors or the simulation running."""
-    parent = os.environ.get("ROSPO_PARENT_PID")
-    if not parent:
+    """Under `agents up`: stop the rig if the supervisor dies, so no orphan keeps the motors or
+    the simulation running."""
+    if not os.environ.get(PARENT_ENV):
         return
-    while True:
+    while not supervisor_gone():
         await asyncio.sleep(0.5)
-        if os.getppid() != int(parent):
-            run.request_stop("supervisor gone")
-            return
+    run.request_stop("supervisor gone")
 
 
 async def _run_phases(run: _Run) -> int:

@@ -42,7 +42,12 @@ class Received:
 
     key: str
     payload: bytes
-    rx_ns: int  # time.time_ns() in the Zenoh callback: MCAP log_time, latency vs `wall`
+    rx_ns: int  # time.time_ns() when handed over: MCAP log_time, latency vs `wall`
+
+    @staticmethod
+    def of(sample: zenoh.Sample) -> Received:
+        """The sample's key and payload, received now."""
+        return Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
 
 
 class _Handoff(Generic[T]):
@@ -200,14 +205,13 @@ def subscribe_to_queue(
     handoff: _Handoff[Received] = _Handoff(loop, _deliverer(queue_or_callback), max_pending)
     push = handoff.push
     put = zenoh.SampleKind.PUT
-    time_ns = time.time_ns
 
     def on_sample(sample: zenoh.Sample) -> None:
         try:
             if sample.kind != put:
                 handoff.producer_drops["delete sample"] += 1
                 return
-            push(Received(str(sample.key_expr), sample.payload.to_bytes(), time_ns()))
+            push(Received.of(sample))
         except Exception:
             handoff.producer_drops["hand-off error"] += 1
 

@@ -65,13 +65,12 @@ class ThreadInbox:
             self._subscribers.append(ring)
             self._polled.append((tag, ring))
             return
-        put = self._put
-        put_kind, time_ns = zenoh.SampleKind.PUT, time.time_ns
+        put, put_kind = self._put, zenoh.SampleKind.PUT
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 if sample.kind == put_kind:
-                    put(tag, Received(str(sample.key_expr), sample.payload.to_bytes(), time_ns()))
+                    put(tag, Received.of(sample))
             except Exception:
                 self.dropped["hand-off error"] += 1
 
@@ -110,8 +109,7 @@ class ThreadInbox:
             sample = ring.try_recv()
             while sample is not None:
                 if sample.kind == zenoh.SampleKind.PUT:
-                    return tag, Received(str(sample.key_expr), sample.payload.to_bytes(),
-                                         time.time_ns())
+                    return tag, Received.of(sample)
                 sample = ring.try_recv()
         return None
 
