@@ -162,6 +162,10 @@ class RospoRig:
         self._platform_pose: PlanarPose | None = None
         self._platform_seen: float = -math.inf
         self._frame_clock: tuple[float, float] | None = None  # (frames' time, loop time) of a frame
+        # predictions of the current tick, per body: the forces, each contact velocity and the
+        # truth all ask for the platform's; dropped with every new loop time and every frame
+        self._predictions: dict[int | None, tuple[Vec2, Vec2, float] | None] = {}
+        self._predictions_at: float | None = None
         self._command_f: dict[int, Vec2] = {}
         self._command_t: dict[int, float] = {}
         self._command_obj: dict[int, object] = {}
@@ -356,6 +360,7 @@ class RospoRig:
             return
         latency = frame.latency_s if frame.latency_s is not None and 0.0 <= frame.latency_s < 0.1 else 0.0
         self._frame_clock = (frame.time_s + latency, frame.received_at)
+        self._predictions_at = None
         ours = {bodies.platform, *(b for b in bodies.turrets if b is not None)}
         poses = {i: p for i, p in frame.bodies.items() if i in ours}
         self.tracker.update(frame.frame_number, frame.time_s, poses, frame.models_changed)
@@ -543,6 +548,15 @@ class RospoRig:
                    ) -> tuple[Vec2, Vec2, float] | None:
         """(position, velocity, platform yaw) now of a turret body (the platform's origin for
         None), the line fits carried forward to the tick (pose_velocity.predict_rigid)."""
+        if self._predictions_at != loop_now:
+            self._predictions_at = loop_now
+            self._predictions.clear()
+        if turret not in self._predictions:
+            self._predictions[turret] = self._predict(turret, loop_now)
+        return self._predictions[turret]
+
+    def _predict(self, turret: int | None, loop_now: float
+                 ) -> tuple[Vec2, Vec2, float] | None:
         bodies = self._bodies
         t_now = self._frames_now(loop_now)
         if bodies is None or t_now is None:
