@@ -146,10 +146,11 @@ class AgentNode:
             if self.meas_queue:
                 deadline = min(deadline, self.meas_queue[0][0] + self.opts.wait_s)
             # A held measurement waits for shares: then they must wake us.
-            item = self.inbox.get(max(deadline - now, 0.0), quiet_wakes=bool(self.meas_queue))
-            while item is not None and not self.stopped:
-                self._dispatch(*item)
-                item = self.inbox.get(0)
+            for tag, item in self.inbox.take(max(deadline - now, 0.0),
+                                             quiet_wakes=bool(self.meas_queue)):
+                if self.stopped:
+                    break
+                self._dispatch(tag, item)
             now = time.monotonic()
             if self.meas_queue:
                 self._try_step()

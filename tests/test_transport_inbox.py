@@ -30,9 +30,7 @@ def drain(inbox: ThreadInbox, n: int, **kw: bool) -> list[tuple[str, object]]:
     deadline = time.monotonic() + TIMEOUT_S
     while len(out) < n:
         assert time.monotonic() < deadline, f"got {len(out)} of {n} items"
-        item = inbox.get(0.05, **kw)
-        if item is not None:
-            out.append(item)
+        out += inbox.take(0.05, **kw)
     return out
 
 
@@ -80,35 +78,49 @@ def test_every_sample_comes_out_with_its_tag_and_payload(wired) -> None:
 
 def test_a_quiet_sample_does_not_end_a_plain_wait(wired) -> None:
     inbox, _, quiet = wired
-    quiet.put(stop("q"))
-    time.sleep(0.2)  # it has arrived (loopback) and waits in the side queue
-    item = inbox.get(0.5)
-    assert item is not None and item[0] == "quiet"  # already there: no wait at all
     threading.Timer(0.05, quiet.put, args=(stop("later"),)).start()
     t0 = time.monotonic()
-    item = inbox.get(1.0)  # nobody wakes us: the whole timeout passes, then it is handed out
+    items = inbox.take(1.0)  # nobody wakes us: the whole timeout passes, then it is handed out
     assert time.monotonic() - t0 >= 0.95
-    assert item is not None and item[0] == "quiet"
+    assert [tag for tag, _ in items] == ["quiet"]
+    assert items[0][1].key == f"{NS}/quiet"
 
 
 def test_a_quiet_sample_ends_the_wait_when_asked_to(wired) -> None:
     inbox, _, quiet = wired
     threading.Timer(0.05, quiet.put, args=(stop("q"),)).start()
     t0 = time.monotonic()
-    item = inbox.get(TIMEOUT_S, quiet_wakes=True)
-    assert item is not None and item[0] == "quiet"
+    items = inbox.take(TIMEOUT_S, quiet_wakes=True)
+    assert [tag for tag, _ in items] == ["quiet"]
     assert time.monotonic() - t0 < TIMEOUT_S / 2  # woken by the sample, not by the timeout
 
 
-def test_quiet_samples_waiting_come_out_before_the_loud_one_that_woke_us(wired) -> None:
+def test_one_take_hands_over_the_quiet_samples_before_the_loud_one_that_woke_us(wired) -> None:
     inbox, loud, quiet = wired
     quiet.put(stop("q1"))
     quiet.put(stop("q2"))
     time.sleep(0.2)
     loud.put(stop("l"))
     time.sleep(0.2)
-    assert [tag for tag, _ in drain(inbox, 3)] == ["quiet", "quiet", "loud"]
-    assert inbox.get(0) is None
+    items = inbox.take(TIMEOUT_S)
+    assert [tag for tag, _ in items] == ["quiet", "quiet", "loud"]
+    assert [r.payload for _, r in items[:2]] == [codec.encode("stop", stop(q)) for q in ("q1", "q2")]
+    assert inbox.take(0) == []
+
+
+def test_a_wildcard_quiet_subscription_reports_each_sample_key(
+        open_peer: Callable[[], zenoh.Session]) -> None:
+    inbox = ThreadInbox()
+    inbox.subscribe(open_peer(), f"{NS}/w/*", "quiet", quiet=True)
+    pubs = [Publisher(open_peer(), f"{NS}/w/{n}", "stop") for n in (1, 2)]
+    matched(*pubs)
+    for pub in pubs:
+        pub.put(stop("x"))
+    items = drain(inbox, 2)
+    assert sorted(r.key for _, r in items) == [f"{NS}/w/1", f"{NS}/w/2"]
+    inbox.close()
+    for pub in pubs:
+        pub.close()
 
 
 def test_backlog_and_closed_inbox_drop(open_peer: Callable[[], zenoh.Session]) -> None:
@@ -122,7 +134,7 @@ def test_backlog_and_closed_inbox_drop(open_peer: Callable[[], zenoh.Session]) -
         time.sleep(0.01)
     time.sleep(0.2)  # the quiet samples are in too
     items = drain(inbox, 6)
-    assert inbox.get(0) is None
+    assert inbox.take(0) == []
     # quiet: the ring keeps the newest three
     assert [r.payload for t, r in items if t == "quiet"] == \
         [codec.encode("stop", stop(f"q{n}")) for n in (3, 4, 5)]
@@ -130,6 +142,6 @@ def test_backlog_and_closed_inbox_drop(open_peer: Callable[[], zenoh.Session]) -
         [codec.encode("stop", stop(f"l{n}")) for n in (0, 1, 2)]
     inbox.close()
     loud.put(stop("after close"))  # the subscriber is undeclared: nothing arrives, nothing breaks
-    assert inbox.get(0.1) is None
+    assert inbox.take(0.1) == []
     loud.close()
     quiet.close()

@@ -36,13 +36,19 @@ DEFAULT_MAX_PENDING = 10_000
 T = TypeVar("T")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, init=False)
 class Received:
     """One sample as handed over from Zenoh: key, raw payload, receive wall time (ns)."""
 
     key: str
     payload: bytes
     rx_ns: int  # time.time_ns() when handed over: MCAP log_time, latency vs `wall`
+
+    # Written out, not generated: a compiled build compiles it (an agent builds three a tick).
+    def __init__(self, key: str, payload: bytes, rx_ns: int) -> None:
+        self.key = key
+        self.payload = payload
+        self.rx_ns = rx_ns
 
     @staticmethod
     def of(sample: zenoh.Sample) -> Received:

@@ -1,7 +1,7 @@
 """Zenoh samples handed to **one consumer thread**, with no event loop in between.
 
 For a process whose whole job is to react to a few topics at a high rate (an agent: its
-measurement and its neighbours' shares, 1 500 samples a second). A blocking `get` wakes on a
+measurement and its neighbours' shares, 1 500 samples a second). A blocking `take` wakes on a
 futex, where an asyncio loop pays a self-pipe write, an epoll wake-up and a pipe read per sample.
 
 Quiet subscriptions. Most of what a sample costs is waking threads: Zenoh's network thread
@@ -9,10 +9,10 @@ hands it to a callback thread, which takes the GIL, runs our few microseconds of
 wakes the consumer, which takes the GIL in turn. An agent needs its neighbours' shares only when
 it steps, on its next measurement, so a quiet subscription has no callback at all: Zenoh keeps
 its samples in a ring channel (the newest `max_pending`; older ones are dropped, uncounted) and
-the consumer takes them out with a non-blocking `try_recv` whenever it looks for work — and,
-while it waits for them (`get(..., quiet_wakes=True)`: a measurement is held until the
-neighbours' previous shares are in), every `POLL_S`. Per agent tick that is one wake-up and one
-callback instead of three of each.
+the consumer takes them all out with non-blocking `try_recv`s each time it wakes — and, while it
+waits for them (`take(..., quiet_wakes=True)`: a measurement is held until the neighbours'
+previous shares are in), every `POLL_S`. Per agent tick that is one wake-up and one callback
+instead of three of each, and one `take` hands over the tick's measurement and shares together.
 
 Loud subscriptions' callbacks only copy the sample and queue it; the consumer publishes from its
 own thread, never from a callback. Keep the inbox referenced: Zenoh undeclares subscribers when
@@ -43,14 +43,15 @@ class ThreadInbox:
 
     Items: ``(tag, Received)`` for data, ``(tag, (key, alive))`` for liveliness changes. Loud
     items (the default) wake the consumer; quiet ones are only looked for. Each subscription is
-    FIFO; quiet items waiting when a loud one is taken come out first, so the order between the
-    two kinds is the arrival order up to one wake-up.
+    FIFO; quiet items waiting when the consumer wakes come out before the loud ones, so the order
+    between the two kinds is the arrival order up to one wake-up.
     """
 
     def __init__(self, max_pending: int = DEFAULT_MAX_PENDING) -> None:
         self._loud: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self._polled: list[tuple[str, Any]] = []  # (tag, subscriber with a ring channel)
-        self._held: tuple[str, Any] | None = None  # a loud item taken while quiet ones waited
+        # (tag, subscriber with a ring channel, its key when exact: the sample's need not be read)
+        self._polled: list[tuple[str, Any, str]] = []
+        self._ready: list[tuple[str, Any]] = []  # quiet items drained, not yet handed out
         self._max_pending = max_pending
         self._subscribers: list[Any] = []
         self.closed = False
@@ -63,7 +64,7 @@ class ThreadInbox:
             ring = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(
                 self._max_pending))
             self._subscribers.append(ring)
-            self._polled.append((tag, ring))
+            self._polled.append((tag, ring, "" if "*" in key_expr else key_expr))
             return
         put, put_kind = self._put, zenoh.SampleKind.PUT
 
@@ -103,51 +104,52 @@ class ThreadInbox:
         if self._admit():
             self._loud.put((tag, item))
 
-    def _poll(self) -> tuple[str, Received] | None:
-        """The next quiet sample, if one is waiting (consumer thread)."""
-        for tag, ring in self._polled:
+    def _drain_quiet(self) -> None:
+        """Move the quiet samples waiting in the ring channels to `_ready` (consumer thread)."""
+        put_kind = zenoh.SampleKind.PUT
+        for tag, ring, key in self._polled:
             sample = ring.try_recv()
             while sample is not None:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    return tag, Received.of(sample)
+                if sample.kind == put_kind:
+                    self._ready.append((tag, Received(key or str(sample.key_expr),
+                                                      sample.payload.to_bytes(), time.time_ns())))
                 sample = ring.try_recv()
-        return None
 
-    def get(self, timeout: float | None, *, quiet_wakes: bool = False) -> tuple[str, Any] | None:
-        """The next item, or None after `timeout` seconds (consumer thread only).
+    def take(self, timeout: float | None, *, quiet_wakes: bool = False) -> list[tuple[str, Any]]:
+        """Everything waiting, in arrival order, as soon as a loud item is (consumer thread).
 
-        With `quiet_wakes`, a quiet item ends the wait too (looked for every `POLL_S`).
+        Waits at most `timeout` seconds (None: for ever) and may then return nothing. With
+        `quiet_wakes`, a quiet item ends the wait too (looked for every `POLL_S`); otherwise quiet
+        items are only looked for when the consumer wakes.
         """
-        quiet = self._poll()
-        if quiet is not None:
-            return quiet
-        held, self._held = self._held, None
-        if held is not None:
-            return held
-        if quiet_wakes and self._polled and (timeout is None or timeout > 0):
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while True:
-                step = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
-                item = self._take(max(step, 0.0))
-                if item is not None:
-                    break
-                quiet = self._poll()
-                if quiet is not None or (deadline is not None and
-                                         time.monotonic() >= deadline):
-                    return quiet
-        else:
-            item = self._take(timeout)
-        quiet = self._poll()
-        if quiet is not None:
-            # Quiet items that came in while we slept arrived before `item` was taken.
-            self._held = item
-            return quiet
-        return item
+        first = self._wait_polling(timeout) if quiet_wakes and self._polled \
+            else self._take(timeout)
+        self._drain_quiet()
+        items, self._ready = self._ready, []
+        if first is not None:
+            items.append(first)
+        loud = self._loud
+        while not loud.empty():
+            items.append(loud.get_nowait())
+        return items
+
+    def _wait_polling(self, timeout: float | None) -> tuple[str, Any] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            self._drain_quiet()
+            if self._ready:
+                return self._take(0.0)
+            step = POLL_S if deadline is None else min(POLL_S, deadline - time.monotonic())
+            item = self._take(max(step, 0.0))
+            if item is not None or (deadline is not None and time.monotonic() >= deadline):
+                return item
 
     def _take(self, timeout: float | None) -> tuple[str, Any] | None:
+        """The next loud item, waiting at most `timeout` s for it (None: for ever)."""
+        if timeout is not None and timeout <= 0:
+            return None if self._loud.empty() else self._loud.get_nowait()
         try:
-            return self._loud.get(timeout=timeout) if timeout is None or timeout > 0 \
-                else self._loud.get_nowait()
+            return self._loud.get(timeout=timeout)
         except queue.Empty:
             return None
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from agents.estimator.planar import Vec2
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, init=False)  # a written __init__ compiles (see estimator/messages.py)
 class EdgeSample:
     """One stage-1/2 sample of an edge, as the stage-3 estimators see it.
 
@@ -42,6 +42,19 @@ class EdgeSample:
     dphi: float
     ds: float
     continuous: bool
+
+    def __init__(self, t: float, dt: float, zdot: Vec2, speed: float, y: Vec2, phi: float,
+                 s: float, dphi: float, ds: float, continuous: bool) -> None:
+        self.t = t
+        self.dt = dt
+        self.zdot = zdot
+        self.speed = speed
+        self.y = y
+        self.phi = phi
+        self.s = s
+        self.dphi = dphi
+        self.ds = ds
+        self.continuous = continuous
 
 
 class _Moments:

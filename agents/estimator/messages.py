@@ -2,6 +2,11 @@
 
 These are the transport-free counterparts of the `meas`, `share` and `estimate` messages of
 DESIGN.md; the agent process and the replay engine convert them to and from the wire.
+
+Each class writes its `__init__` out, with @dataclass(init=False) for the rest: a compiled build
+(mypyc) compiles a written `__init__`, while the one @dataclass generates stays interpreted, and
+a live agent builds a handful of these every tick. `tests/test_message_types.py` holds the
+written signatures to the fields.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from dataclasses import dataclass, field
 from agents.estimator.planar import Vec2
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, init=False)
 class Measurement:
     """Agent i's own data at tick k: force `f` (N) it applies and the velocity `vel` (m/s) of its
     contact point, both world frame; `tau` (N·m) a torque it applies (0 for ROSPO's turrets)."""
@@ -22,8 +27,15 @@ class Measurement:
     vel: Vec2
     tau: float = 0.0
 
+    def __init__(self, k: int, t: float, f: Vec2, vel: Vec2, tau: float = 0.0) -> None:
+        self.k = k
+        self.t = t
+        self.f = f
+        self.vel = vel
+        self.tau = tau
 
-@dataclass(slots=True)
+
+@dataclass(slots=True, init=False)
 class Share:
     """What agent `sender` tells its neighbours after its step at tick k.
 
@@ -58,8 +70,28 @@ class Share:
     flux: dict[int, tuple[float, ...]] = field(default_factory=dict)
     zflux: dict[int, Vec2] = field(default_factory=dict)
 
+    def __init__(self, sender: int, k: int, t: float, vel: Vec2, deg: int,
+                 zij: dict[int, Vec2 | None] | None = None, z: Vec2 | None = None,
+                 consensus: tuple[tuple[float, ...], ...] = (), omega: float | None = None,
+                 ready: int = 0, aux: dict[str, tuple[float, ...]] | None = None,
+                 flux: dict[int, tuple[float, ...]] | None = None,
+                 zflux: dict[int, Vec2] | None = None) -> None:
+        self.sender = sender
+        self.k = k
+        self.t = t
+        self.vel = vel
+        self.deg = deg
+        self.zij = {} if zij is None else zij
+        self.z = z
+        self.consensus = consensus
+        self.omega = omega
+        self.ready = ready
+        self.aux = {} if aux is None else aux
+        self.flux = {} if flux is None else flux
+        self.zflux = {} if zflux is None else zflux
 
-@dataclass(slots=True)
+
+@dataclass(slots=True, init=False)
 class Estimate:
     """Agent i's estimates after its step at tick k; a quantity not yet estimated is None.
 
@@ -81,3 +113,21 @@ class Estimate:
     eta: float | None
     d: dict[int, float | None]
     phase: str
+
+    def __init__(self, agent: int, k: int, t: float, omega: float | None, z: Vec2 | None,
+                 z_c: Vec2 | None, J: float | None, m: float | None, v_c: Vec2 | None,
+                 f_mean: Vec2 | None, eta: float | None, d: dict[int, float | None],
+                 phase: str) -> None:
+        self.agent = agent
+        self.k = k
+        self.t = t
+        self.omega = omega
+        self.z = z
+        self.z_c = z_c
+        self.J = J
+        self.m = m
+        self.v_c = v_c
+        self.f_mean = f_mean
+        self.eta = eta
+        self.d = d
+        self.phase = phase
