@@ -108,16 +108,18 @@ def test_one_take_hands_over_the_quiet_samples_before_the_loud_one_that_woke_us(
     assert inbox.take(0) == []
 
 
-def test_a_wildcard_quiet_subscription_reports_each_sample_key(
-        open_peer: Callable[[], zenoh.Session]) -> None:
+@pytest.mark.parametrize("quiet", [True, False], ids=["quiet", "loud"])
+def test_a_wildcard_subscription_reports_each_sample_key(
+        open_peer: Callable[[], zenoh.Session], quiet: bool) -> None:
     inbox = ThreadInbox()
-    inbox.subscribe(open_peer(), f"{NS}/w/*", "quiet", quiet=True)
-    pubs = [Publisher(open_peer(), f"{NS}/w/{n}", "stop") for n in (1, 2)]
+    prefix = f"{NS}/w-{'quiet' if quiet else 'loud'}"
+    inbox.subscribe(open_peer(), f"{prefix}/*", "w", quiet=quiet)
+    pubs = [Publisher(open_peer(), f"{prefix}/{n}", "stop") for n in (1, 2)]
     matched(*pubs)
     for pub in pubs:
         pub.put(stop("x"))
     items = drain(inbox, 2)
-    assert sorted(r.key for _, r in items) == [f"{NS}/w/1", f"{NS}/w/2"]
+    assert sorted(r.key for _, r in items) == [f"{prefix}/1", f"{prefix}/2"]
     inbox.close()
     for pub in pubs:
         pub.close()

@@ -51,9 +51,10 @@ class Received:
         self.rx_ns = rx_ns
 
     @staticmethod
-    def of(sample: zenoh.Sample) -> Received:
-        """The sample's key and payload, received now."""
-        return Received(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+    def of(sample: zenoh.Sample, key: str = "") -> Received:
+        """The sample's key and payload, received now. A subscriber to an exact key passes it as
+        `key`, which spares reading (formatting) the sample's own."""
+        return Received(key or str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
 
 
 class _Handoff(Generic[T]):

@@ -49,7 +49,7 @@ class ThreadInbox:
 
     def __init__(self, max_pending: int = DEFAULT_MAX_PENDING) -> None:
         self._loud: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        # (tag, subscriber with a ring channel, its key when exact: the sample's need not be read)
+        # (tag, subscriber with a ring channel, its key if exact: see Received.of)
         self._polled: list[tuple[str, Any, str]] = []
         self._ready: list[tuple[str, Any]] = []  # quiet items drained, not yet handed out
         self._max_pending = max_pending
@@ -60,18 +60,19 @@ class ThreadInbox:
     def subscribe(self, session: zenoh.Session, key_expr: str, tag: str, *,
                   quiet: bool = False) -> None:
         """Deliver the samples of `key_expr` as ``(tag, Received)``."""
+        exact = "" if "*" in key_expr else key_expr
         if quiet:
             ring = session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(
                 self._max_pending))
             self._subscribers.append(ring)
-            self._polled.append((tag, ring, "" if "*" in key_expr else key_expr))
+            self._polled.append((tag, ring, exact))
             return
         put, put_kind = self._put, zenoh.SampleKind.PUT
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 if sample.kind == put_kind:
-                    put(tag, Received.of(sample))
+                    put(tag, Received.of(sample, exact))
             except Exception:
                 self.dropped["hand-off error"] += 1
 
@@ -111,8 +112,7 @@ class ThreadInbox:
             sample = ring.try_recv()
             while sample is not None:
                 if sample.kind == put_kind:
-                    self._ready.append((tag, Received(key or str(sample.key_expr),
-                                                      sample.payload.to_bytes(), time.time_ns())))
+                    self._ready.append((tag, Received.of(sample, key)))
                 sample = ring.try_recv()
 
     def take(self, timeout: float | None, *, quiet_wakes: bool = False) -> list[tuple[str, Any]]:
