@@ -4,7 +4,6 @@ must still take exactly its dataclass fields, in order, with the fields' default
 from __future__ import annotations
 
 import dataclasses
-import inspect
 
 import pytest
 
@@ -12,31 +11,44 @@ from agents.estimator.distance import EdgeSample
 from agents.estimator.messages import Estimate, Measurement, Share
 from transport.bridge import Received
 
-WRITTEN_INIT = [Measurement, Share, Estimate, EdgeSample, Received]
+# Every field of each type given a distinct value of its type (a compiled __init__ checks types),
+# so that a value landing in the wrong field shows.
+VALUES: dict[type, dict[str, object]] = {
+    Measurement: {"k": 3, "t": 0.5, "f": (1.0, 2.0), "vel": (3.0, 4.0), "tau": 0.25},
+    Share: {"sender": 2, "k": 7, "t": 0.125, "vel": (0.1, 0.2), "deg": 3, "zij": {1: (0.3, 0.4)},
+            "z": (0.5, 0.6), "consensus": ((1.0, 2.0, 3.0),), "omega": 0.7, "ready": 4,
+            "aux": {"x": (8.0,)}, "flux": {1: (9.0, 10.0, 11.0)}, "zflux": {1: (12.0, 13.0)}},
+    Estimate: {"agent": 1, "k": 9, "t": 0.25, "omega": 0.1, "z": (0.2, 0.3), "z_c": (0.4, 0.5),
+               "J": 1.5, "m": 2.5, "v_c": (0.6, 0.7), "f_mean": (0.8, 0.9), "eta": 3.5,
+               "d": {2: 0.75}, "phase": "complete"},
+    EdgeSample: {"t": 0.5, "dt": 0.002, "zdot": (0.1, 0.2), "speed": 0.25, "y": (0.6, 0.8),
+                 "phi": 1.25, "s": 2.5, "dphi": 0.01, "ds": 0.02, "continuous": True},
+    Received: {"key": "ns/meas/1", "payload": b"\x80", "rx_ns": 12345},
+}
 
 
-@pytest.mark.parametrize("cls", WRITTEN_INIT, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("cls", list(VALUES), ids=lambda c: c.__name__)
 def test_init_takes_the_fields_in_order_with_their_defaults(cls: type) -> None:
-    params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+    # By behaviour, not by inspect.signature: a compiled __init__ has no signature to read.
     fields = dataclasses.fields(cls)
-    assert [p.name for p in params] == [f.name for f in fields]
-    required = {}
-    for p, f in zip(params, fields, strict=True):
-        if f.default is not dataclasses.MISSING:
-            assert p.default == f.default, f.name
-        elif f.default_factory is not dataclasses.MISSING:
-            assert p.default is None, f.name  # None stands for "a fresh default_factory()"
-        else:
-            assert p.default is inspect.Parameter.empty, f.name
-            required[f.name] = object()
+    given = VALUES[cls]
+    assert list(given) == [f.name for f in fields]
+    for built in (cls(*given.values()), cls(**given)):
+        assert {name: getattr(built, name) for name in given} == given
+    required = {f.name: given[f.name] for f in fields
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
     built = cls(**required)
     for f in fields:
         if f.name in required:
-            assert getattr(built, f.name) is required[f.name]
+            assert getattr(built, f.name) == required[f.name]
         elif f.default_factory is not dataclasses.MISSING:
-            assert getattr(built, f.name) == f.default_factory()
+            assert getattr(built, f.name) == f.default_factory(), f.name
         else:
-            assert getattr(built, f.name) == f.default
+            assert getattr(built, f.name) == f.default, f.name
+    with pytest.raises(TypeError):
+        cls(*list(required.values())[:-1])
+    with pytest.raises(TypeError):
+        cls(*given.values(), 0)
 
 
 def test_default_containers_are_not_shared() -> None:
