@@ -2,8 +2,9 @@
 extension modules): the estimator and replay's in-process network, and an agent process's
 receive, step and publish path (inbox, codec, wire format, latency histogram, the process loop).
 
-The same type-annotated Python, compiled to C: replay runs ~2.4x faster, with byte-identical
-output (tests/test_compiled_build.py), and a live agent takes ~2 points of a core less. The .py
+The same type-annotated Python, compiled to C: faster replay and less CPU per live agent (the
+README's "How fast" and "Live" give the figures), with byte-identical output
+(tests/test_compiled_build.py). The .py
 files ship too, and Python uses them wherever the compiled modules are missing, so the build
 falls back to pure Python, with a warning, when mypyc or a C compiler is not there. It is
 skipped on purpose for editable installs (a compiled module next to its source would shadow
@@ -39,7 +40,7 @@ def compiled_extensions() -> list:
         extensions = mypycify(["--ignore-missing-imports", *HOT], opt_level="3")
     except (Exception, SystemExit) as exc:  # no mypy, or a type error (mypy exits)
         print(f"rospo-agents: WARNING: not compiling the estimator ({exc}); pure Python, "
-              f"~2.4x slower replay", file=sys.stderr)
+              f"about 3x slower replay", file=sys.stderr)
         return []
     for ext in extensions:
         ext.optional = True  # no C compiler: install the pure-Python modules instead

@@ -18,8 +18,8 @@ replay of its recorded measurements agree, and with faults on they see the same 
 One thread. Zenoh's callbacks queue every sample (`transport.inbox.ThreadInbox`) and the
 process's main thread takes them out, steps, and publishes — no event loop: at 1 500 samples a
 second an asyncio hand-off (self-pipe write, epoll wake-up, pipe read per sample) cost more CPU
-than the estimator itself. Shares are not handed over at all: the agent polls them from Zenoh's
-ring channels when it steps, so a tick costs one wake-up (the measurement's), not three.
+than the estimator itself. Shares are not handed over at all: the agent drains them from Zenoh's
+ring channels when it wakes, so a tick costs one wake-up (the measurement's), not three.
 
 Edges. A neighbour whose liveliness token disappears (crash) or whose shares stop arriving for
 `silence_s` while measurements keep coming (a frozen process) loses its edge at once; the

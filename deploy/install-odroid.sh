@@ -106,7 +106,7 @@ say "rospo-agents from $SRC -> $VENV ($ARCH)"
 
 # 1. packages ----------------------------------------------------------------------------------
 # build-essential + python3-dev: `pip install` compiles the estimator with mypyc (setup.py; it
-# falls back to pure Python, 2.4x slower, without a compiler)
+# falls back to pure Python, about 3x slower, without a compiler)
 PACKAGES=(python3 python3-venv python3-pip python3-dev build-essential python3-numpy udev
           ca-certificates)
 if [[ "$ARCH" == armhf ]]; then

@@ -21,24 +21,24 @@ COMPILED = not agents.estimator.agent.__file__.endswith(".py")
 pytestmark = pytest.mark.skipif(not COMPILED, reason="the installed estimator is pure Python")
 
 
-def run(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
-    """`agents ...` from the compiled install, or (`source`) from the checkout's .py files."""
+def python(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
+    """`python ARGS` importing the compiled install, or (`source`) the checkout's .py files."""
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)
     if source:
         env["PYTHONPATH"] = str(ROOT)
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300, check=True)
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300, check=True)
+
+
+def run(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
+    """`agents ...` from the compiled install, or (`source`) from the checkout's .py files."""
+    return python(["-m", "agents.cli", *args], cwd, source=source)
 
 
 def which_build(cwd: Path, *, source: bool) -> str:
-    env = dict(os.environ)
-    env.pop("PYTHONPATH", None)
-    if source:
-        env["PYTHONPATH"] = str(ROOT)
-    return subprocess.run([sys.executable, "-c", "import agents.estimator.agent as m, "
-                           "transport.network as n; print(m.__file__, n.__file__)"],
-                          cwd=cwd, env=env, capture_output=True, text=True, check=True).stdout
+    return python(["-c", "import agents.estimator.agent as m, transport.network as n; "
+                   "print(m.__file__, n.__file__)"], cwd, source=source).stdout
 
 
 @pytest.mark.slow

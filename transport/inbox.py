@@ -92,17 +92,12 @@ class ThreadInbox:
         self._subscribers.append(session.liveliness().declare_subscriber(
             key_expr, on_sample, history=True))
 
-    def _admit(self) -> bool:
+    def _put(self, tag: str, item: Any) -> None:
         if self.closed:
             self.dropped["closed"] += 1
-            return False
-        if self._loud.qsize() >= self._max_pending:
+        elif self._loud.qsize() >= self._max_pending:
             self.dropped["backlog full"] += 1
-            return False
-        return True
-
-    def _put(self, tag: str, item: Any) -> None:
-        if self._admit():
+        else:
             self._loud.put((tag, item))
 
     def _drain_quiet(self) -> None:

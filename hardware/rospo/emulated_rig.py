@@ -25,17 +25,16 @@ How the endpoints are resolved (``deploy/rig/emulated.toml``): ``port = "emulate
 
 Use from Python: ``rig = start_emulated_rig(config)`` (threads of the calling process: one per
 pty, one for Motive and the physics; returns when everything listens), ``rig.config`` for the
-backend, ``rig.close()`` — what the tests do, to reach into the device models.
-:class:`~hardware.rospo.rig.RospoRig`, when its configuration still says "emulated", runs the
-command below in a process of its own instead (`hardware.rospo.emulated_process`). From a shell::
+backend, ``rig.close()`` — what the tests do, to reach into the device models. From a shell::
 
     python -m hardware.rospo.emulated_rig --config deploy/rig/emulated.toml [--write-config F]
         [--truth-to HOST:PORT] [--exit-with-parent]
 
 prints the endpoints (and writes the resolved configuration for another process, e.g.
 ``agents hardware --rig rospo --rig-config F``), then runs until SIGINT/SIGTERM. This is how
-:class:`~hardware.rospo.rig.RospoRig` runs it (`hardware.rospo.emulated_process`), with the
-exact truth sent back over loopback UDP (`hardware.rospo.truth_link`).
+:class:`~hardware.rospo.rig.RospoRig` runs it when its configuration still says "emulated"
+(`hardware.rospo.emulated_process`), with the exact truth sent back over loopback UDP
+(`hardware.rospo.truth_link`).
 
 The physics steps at 1 kHz of wall-clock time (exactly to each frame's time, so the poses carry
 no timing jitter of their own; behind time, in at most :data:`MAX_SUBSTEPS` longer steps);

@@ -378,20 +378,19 @@ class RospoRig:
         if self._opened:
             self._check_safety(loop_now)
         exciting = self._opened and commands is None and self.arm_requested and not self._halted
-        emulated = self._emulated if self._emulated is not None and not self._emulated.closed \
+        # Against an emulated rig the truth is its physics (exact; None until the emulator
+        # process's first datagram), else the mocap state, computed once per tick for the
+        # excitation and the truth.
+        emulated = self._emulated
+        exact = emulated.truth_at(loop_now) if emulated is not None and not emulated.closed \
             else None
-        # one mocap state per tick, for the excitation and (on the real rig) the truth
-        mocap = self._mocap_state(loop_now) if exciting or emulated is None else None
+        mocap = self._mocap_state(loop_now) if exciting or exact is None else None
         if exciting:
             commands = self._excitation(t, mocap)
         if self._opened and commands is not None:
             self._take_commands(commands, loop_now)
             self._drive(loop_now)
         meas = {a: self._measure(i, a, loop_now) for i, a in enumerate(self.agents)}
-        # against an emulated rig the truth is its physics (exact), else the mocap state
-        exact = emulated.truth_at(loop_now) if emulated is not None else None
-        if exact is None and mocap is None:  # no datagram from the emulator process yet
-            mocap = self._mocap_state(loop_now)
         truth = exact.as_message() if exact is not None else mocap
         return RigTick(k, t, meas, truth, self._status(loop_now))
 
