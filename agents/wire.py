@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from agents.estimator.ledger import Record
 from agents.estimator.messages import Estimate, Measurement, Share
 
 
@@ -41,7 +42,22 @@ def share_to_wire(s: Share) -> dict[str, Any]:
         aux[f"zphi{j}"] = [zphi[0], zphi[1]]
     if aux:
         msg["aux"] = aux
+    if s.ledger:
+        msg["ledger"] = [record_to_wire(r) for r in s.ledger]
     return msg
+
+
+def record_to_wire(r: Record) -> list[Any]:
+    """[origin, block, epoch, ready, sums flattened newest first, edges]."""
+    return [r.origin, r.block, r.epoch, r.ready, [c for s in r.sums for c in s],
+            {str(j): None if e is None else [e[0], e[1]] for j, e in r.edges.items()}]
+
+
+def record_from_wire(item: list[Any]) -> Record:
+    origin, block, epoch, ready, flat, edges = item
+    sums = tuple((flat[c], flat[c + 1], flat[c + 2]) for c in range(0, len(flat), 3))
+    return Record(origin, block, epoch, sums, ready,
+                  {int(j): None if e is None else (e[0], e[1]) for j, e in edges.items()})
 
 
 def share_from_wire(sender: int, msg: Mapping[str, Any]) -> Share:
@@ -80,9 +96,11 @@ def share_from_wire(sender: int, msg: Mapping[str, Any]) -> Share:
         extra = {k: tuple(v) if isinstance(v, list) else (v,) for k, v in aux.items()}
     zij = {int(key): None if z is None else (z[0], z[1]) for key, z in msg["zij"].items()}
     z, vel = msg.get("z"), msg["vel"]
+    records = msg.get("ledger")
+    ledger = tuple(record_from_wire(item) for item in records) if records else ()
     return Share(sender, msg["k"], msg["t"], (vel[0], vel[1]), msg["deg"], zij,
                  None if z is None else (z[0], z[1]), tuple(stages), msg.get("omega"),
-                 int(msg.get("ready") or 0), extra, flux, zflux)
+                 int(msg.get("ready") or 0), extra, flux, zflux, ledger)
 
 
 def _stage(value: Any, name: str, width: int | None) -> tuple[float, ...]:

@@ -8,6 +8,7 @@ import dataclasses
 import pytest
 
 from agents.estimator.distance import EdgeSample
+from agents.estimator.ledger import Interval, Record
 from agents.estimator.messages import Estimate, Measurement, Share
 from transport.bridge import Received
 
@@ -17,7 +18,11 @@ VALUES: dict[type, dict[str, object]] = {
     Measurement: {"k": 3, "t": 0.5, "f": (1.0, 2.0), "vel": (3.0, 4.0), "tau": 0.25},
     Share: {"sender": 2, "k": 7, "t": 0.125, "vel": (0.1, 0.2), "deg": 3, "zij": {1: (0.3, 0.4)},
             "z": (0.5, 0.6), "consensus": ((1.0, 2.0, 3.0),), "omega": 0.7, "ready": 4,
-            "aux": {"x": (8.0,)}, "flux": {1: (9.0, 10.0, 11.0)}, "zflux": {1: (12.0, 13.0)}},
+            "aux": {"x": (8.0,)}, "flux": {1: (9.0, 10.0, 11.0)}, "zflux": {1: (12.0, 13.0)},
+            "ledger": (Record(1, 5, 0, ((1.0, 2.0, 3.0),), True, {2: (0.1, 0.2)}),)},
+    Record: {"origin": 3, "block": 12, "epoch": 2, "sums": ((1.0, 2.0, 3.0), (0.5, 1.5, 2.5)),
+             "ready": True, "edges": {2: (0.1, 0.2), 4: None}},
+    Interval: {"first": 4, "last": 6, "total": (1.0, 2.0, 3.0), "ticks": 20, "valid": False},
     Estimate: {"agent": 1, "k": 9, "t": 0.25, "omega": 0.1, "z": (0.2, 0.3), "z_c": (0.4, 0.5),
                "J": 1.5, "m": 2.5, "v_c": (0.6, 0.7), "f_mean": (0.8, 0.9), "eta": 3.5,
                "d": {2: 0.75}, "phase": "complete"},

@@ -98,6 +98,7 @@ TYPES: dict[str, str] = {
     "id_map_vec2": "map agent id -> vec2 or null",
     "id_map_float": "map agent id -> float or null",
     "aux_map": "map str -> float or list of floats",
+    "records": "list of ledger records [origin, block, epoch, ready, sums, edges]",
     "nested": "map of numbers, strings, bools, lists and maps",
 }
 
@@ -144,6 +145,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "omega": nullable("float"),
         "ready": optional("tick"),  # readiness hop count (see agents/estimator/messages.py)
         "aux": optional("aux_map"),  # extra consensus states of robust variants
+        "ledger": optional("records"),  # team "ledger" records relayed (agents/estimator/ledger.py)
     },
     "estimate": {
         **_HEADER,
@@ -282,6 +284,20 @@ def _is_aux_map(x: Any) -> bool:
     return True
 
 
+def _is_record(x: Any) -> bool:
+    if x.__class__ is not list or len(x) != 6:
+        return False
+    origin, block, epoch, ready, sums, edges = x
+    return (_is_int(origin) and origin >= 1 and _is_int(block) and block >= 0
+            and _is_int(epoch) and 0 <= epoch <= block and ready.__class__ is bool
+            and _is_float_list(sums) and 0 < len(sums) and len(sums) % 3 == 0
+            and _is_id_map_vec2(edges))
+
+
+def _is_records(x: Any) -> bool:
+    return x.__class__ is list and all(_is_record(item) for item in x)
+
+
 def _is_nested_value(x: Any, depth: int) -> bool:
     cls = x.__class__
     if cls is str or cls is bool or _num(x):
@@ -322,6 +338,7 @@ _CHECK_EXPR: dict[str, str] = {
     "id_map_vec2": "_is_id_map_vec2(x)",
     "id_map_float": "_is_id_map_float(x)",
     "aux_map": "_is_aux_map(x)",
+    "records": "_is_records(x)",
     "nested": "_is_nested(x)",
 }
 assert set(_CHECK_EXPR) == set(TYPES)
@@ -337,6 +354,7 @@ _GENERATED_GLOBALS: dict[str, Any] = {
     "_is_id_map_vec2": _is_id_map_vec2,
     "_is_id_map_float": _is_id_map_float,
     "_is_aux_map": _is_aux_map,
+    "_is_records": _is_records,
     "_is_nested": _is_nested,
 }
 
@@ -536,6 +554,10 @@ _JSON_TYPES: dict[str, dict[str, Any]] = {
         "type": "object",
         "additionalProperties": {"anyOf": [_NUMBER, {"type": "array", "items": _NUMBER}]},
     },
+    "records": {
+        "type": "array",
+        "items": {"type": "array", "minItems": 6, "maxItems": 6},
+    },
     "nested": {"type": "object"},
 }
 assert set(_JSON_TYPES) == set(TYPES)
@@ -577,7 +599,8 @@ _EXAMPLES: dict[str, dict[str, Any]] = {
               "z": [[0.5, -0.1], [0.0, 0.4], [-0.5, -0.1], [0.0, -0.6]]},
     "share": {"v": 1, "k": 1200, "t": 2.4, "vel": [0.01, 0.02], "deg": 2,
               "zij": {"1": [0.5, 0.1], "3": None}, "z": [0.1, 0.2], "xf": [0.3, -0.1],
-              "xeta": 0.02, "omega": 0.9, "aux": {"w": 0.5, "hist": [0.1, 0.2, 0.3]}},
+              "xeta": 0.02, "omega": 0.9, "aux": {"w": 0.5, "hist": [0.1, 0.2, 0.3]},
+              "ledger": [[2, 119, 0, True, [10.0, -2.0, 0.5, 9.5, -1.9, 0.4], {"1": [0.5, 0.1]}]]},
     "estimate": {"v": 1, "k": 1200, "t": 2.4, "omega": 0.9, "z": [0.1, 0.2], "z_c": [0.0, 0.1],
                  "J": 0.61, "m": 5.3, "v_c": [0.0, 0.0], "f_mean": [0.1, 0.0], "eta": 0.02,
                  "d": {"1": 0.7, "3": None}, "phase": "mass", "lat_ms": 0.4, "stale": 0,

@@ -31,6 +31,7 @@ from agents.estimator.consensus import (
     ProportionalIntegralConsensus,
 )
 from agents.estimator.edge import EdgeEstimator
+from agents.estimator.ledger import Interval, Ledger
 from agents.estimator.mass import DifferencedMassRegression, FilteredMassRegression
 from agents.estimator.messages import Estimate, Measurement, Share
 from agents.estimator.observer import KalmanCoMObserver, ThesisCoMObserver
@@ -41,6 +42,7 @@ from agents.estimator.velocity import com_velocity
 log = logging.getLogger(__name__)
 
 HISTORY_TICKS = 500  # own-velocity / edge-vector history for tick pairing (1 s at 500 Hz)
+LAG_TICKS = 2048  # how far stages 9 and 11 may run behind the tick with team "ledger" (4 s)
 _MISSING = object()
 _SHARE_ORDER = attrgetter("sender", "k")
 _ANCHOR_OMEGA_MIN = 0.2  # rad/s: below, z_i from velocities is too noisy to anchor on
@@ -54,10 +56,11 @@ class AgentEstimator:
     n_agents:   n, assumed known (f̃ = n f_mean, η̃ = n mean η)
     """
 
-    __slots__ = ("_first_contact", "_hist", "_neighbour_set", "_obs_cache",
+    __slots__ = ("_fed_k", "_first_contact", "_hist", "_lag", "_ledger_mean", "_neighbour_set",
+                 "_obs_cache", "_obs_start_t", "_omega_at", "_theta",
                  "_obs_queue", "_obs_time", "_observer_reported", "_omega_sample_t", "_u_prev",
                  "centroid_balance", "cfg", "consensus", "counters", "edges", "edges_ready_at",
-                 "i", "k", "mass", "n", "neighbours", "network_ready_at", "observer",
+                 "i", "k", "ledger", "mass", "n", "neighbours", "network_ready_at", "observer",
                  "omega_raw", "omega_tracker", "ready_hops", "t", "views", "z")
 
     def __init__(self, agent_id: int, neighbours: Iterable[int], n_agents: int,
@@ -94,6 +97,16 @@ class AgentEstimator:
         self.mass: FilteredMassRegression | DifferencedMassRegression | None = None
         self._observer_reported = False
         self._obs_cache: tuple[float, Vec2 | None, float | None] = (-1.0, None, None)
+        # Team "ledger": exact team sums over past intervals, stages 9 and 11 fed behind the tick.
+        self.ledger = Ledger(agent_id, n_agents, block_ticks=config.ledger_block_ticks,
+                             window=config.ledger_window) if config.team == "ledger" else None
+        self._theta = 0.0  # ∫ω̂ dt (rad): carries past vectors to the present
+        # Ring of the last LAG_TICKS ticks: (k, t, ∫ω̂ dt, ω̂, v̂_C or None).
+        self._lag: list[tuple[int, float, float, float, Vec2 | None] | None] = [None] * LAG_TICKS
+        self._omega_at: dict[float, float] = {}  # stage-6 ω sample by its instant
+        self._obs_start_t: float | None = None
+        self._fed_k: int | None = None  # last tick fed to stages 9 and 11
+        self._ledger_mean: tuple[float, float, float] | None = None
 
     # -- graph changes (live: a neighbour crashed, froze or came back) ---------------------------
     def drop_neighbour(self, j: int) -> None:
@@ -127,6 +140,13 @@ class AgentEstimator:
 
     # -- the step --------------------------------------------------------------------------------
     def step(self, meas: Measurement, inbox: Sequence[Share]) -> tuple[Share, Estimate]:
+        """One tick k: agent i's measurement and the neighbours' shares that arrived since the
+        last tick; returns what to share and the estimates."""
+        if self.ledger is not None:
+            return self._step_ledger(meas, inbox)
+        return self._step_consensus(meas, inbox)
+
+    def _step_consensus(self, meas: Measurement, inbox: Sequence[Share]) -> tuple[Share, Estimate]:
         cfg = self.cfg
         k, t = meas.k, meas.t
         dt = t - self.t if self.t is not None else cfg.ts
@@ -329,6 +349,195 @@ class AgentEstimator:
             eta=eta_total if centroid_ok else None,
             d={j: self.edges[j].d for j in self.neighbours}, phase=phase)
         return share, estimate
+
+    # -- the step with team "ledger" (delay-tolerant) ----------------------------------------------
+    def _step_ledger(self, meas: Measurement, inbox: Sequence[Share]) -> tuple[Share, Estimate]:
+        """Stages 1-4 and 6 as in the consensus step (pairing by tick); stage 5 from the ledger's
+        edge graph; stages 7-8 as exact team sums over past intervals, on which stages 9 and 11
+        run behind the tick; stage 10 and the reported ẑ_C at the present (docs/delay-tolerance.md)."""
+        cfg = self.cfg
+        ledger = self.ledger
+        assert ledger is not None
+        k, t = meas.k, meas.t
+        dt = t - self.t if self.t is not None else cfg.ts
+        self._remember(k, t, meas.vel)
+        changed = False
+        if inbox:
+            self._receive(inbox)
+            for share in inbox:
+                if share.ledger and share.sender in self._neighbour_set:
+                    changed = ledger.merge(share.ledger) or changed
+        omega_prev = self.omega_tracker.at(t)
+        rate = omega_prev if omega_prev is not None else 0.0
+        self._theta += rate * dt
+
+        # Stages 4 and 6 per neighbour: raw edge vectors, per-edge ω.
+        raw: dict[int, Vec2 | None] = {}
+        omegas = []
+        sample_t = None
+        all_ready = bool(self.neighbours)
+        for j in self.neighbours:
+            edge = self.edges[j]
+            raw[j] = edge.z_at(t)
+            if not edge.ready:
+                all_ready = False
+            elif edge.omega is not None:
+                omegas.append(edge.omega)
+            if edge.last_t is not None and (sample_t is None or edge.last_t > sample_t):
+                sample_t = edge.last_t
+        self._hist[k % HISTORY_TICKS] = (k, t, meas.vel, raw)
+        new_omega = bool(omegas) and sample_t != self._omega_sample_t
+        if new_omega and sample_t is not None:
+            self.omega_raw = sum(omegas) / len(omegas)
+            self._omega_sample_t = sample_t
+            self._omega_at[sample_t] = self.omega_raw
+            self.omega_tracker.update(sample_t, self.omega_raw)
+        omega_hat = self.omega_tracker.at(t)
+
+        # Stage 5: the least-squares centroid of the team's edge graph, carried to this tick.
+        if self.z is not None and rate:
+            self.z = rotate(self.z, rate * dt)
+        if changed or self.z is None:
+            self.z = self._ledger_centroid() or self.z
+        z = self.z if self.z is not None else ZERO
+
+        # Stages 7-8 contributions, and the own record at the end of a block.
+        f = meas.f
+        eta_i = -z[1] * f[0] + z[0] * f[1] + meas.tau
+        if self.edges_ready_at is None and all_ready:
+            self.edges_ready_at = t
+        own = ledger.add_own(k, f, eta_i, self.edges_ready_at is not None, raw)
+        if self.network_ready_at is None and ledger.team_ready:
+            self.network_ready_at = t
+        team_ready = self.network_ready_at is not None
+        self.ready_hops = self.n if team_ready else (1 if self.edges_ready_at is not None else 0)
+        centroid_ok = team_ready and t - self.network_ready_at >= cfg.centroid_settle_s
+        if centroid_ok and self._obs_start_t is None:
+            self._obs_start_t = t
+
+        # Stage 9 (observer) and 11 (mass) behind the tick, on the completed intervals.
+        z_c = self._reported_com(t, omega_hat)
+        v_c = com_velocity(meas.vel, omega_hat, z, z_c) \
+            if z_c is not None and omega_hat is not None else None
+        self._lag[k % LAG_TICKS] = (k, t, self._theta, omega_hat if omega_hat is not None else 0.0,
+                                    v_c)
+        self.k, self.t = k, t
+        if own is not None or changed:
+            for interval in ledger.intervals():
+                self._feed_interval(interval)
+        z_c = self._reported_com(t, omega_hat)
+        J = self._obs_cache[2] if z_c is not None else None
+        m = self.mass.mass if self.mass is not None and self.mass.elapsed >= cfg.mass_min_s \
+            else None
+
+        obs = self.observer
+        phase = ("complete" if m is not None else "dynamic" if obs is not None
+                 else "centroid" if self.edges_ready_at is not None else "kinematic")
+        mean = self._ledger_mean
+        relay = ledger.relay() if k % cfg.ledger_relay_every == cfg.ledger_relay_every - 1 else ()
+        share = Share(sender=self.i, k=k, t=t, vel=meas.vel, deg=len(self.neighbours), zij=raw,
+                      z=self.z, omega=omega_hat, ready=self.ready_hops, ledger=relay)
+        estimate = Estimate(
+            agent=self.i, k=k, t=t, omega=omega_hat,
+            z=self.z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c,
+            f_mean=(mean[0] / self.n, mean[1] / self.n) if mean is not None else None,
+            eta=mean[2] if mean is not None and centroid_ok else None,
+            d={j: self.edges[j].d for j in self.neighbours}, phase=phase)
+        return share, estimate
+
+    def _theta_at(self, k: int) -> float | None:
+        entry = self._lag[k % LAG_TICKS]
+        return entry[2] if entry is not None and entry[0] == k else None
+
+    def _ledger_centroid(self) -> Vec2 | None:
+        """ẑ_i = Σ_e c_e ē_e with every edge vector turned from its block's last tick to now by
+        the body's rotation since, ∫ω̂ dt from the own history (exact for a rigid body)."""
+        assert self.ledger is not None
+        terms = self.ledger.edge_estimates()
+        if not terms:
+            return None
+        B = self.ledger.block_ticks
+        x = y = 0.0
+        for c, block, e in terms:
+            then = self._theta_at((block + 1) * B - 1)
+            if then is None:
+                return None  # older than the history: keep the estimate we have
+            a = self._theta - then
+            ca, sa = math.cos(a), math.sin(a)
+            x += c * (ca * e[0] - sa * e[1])
+            y += c * (sa * e[0] + ca * e[1])
+        return (x, y)
+
+    def _reported_com(self, t: float, omega_hat: float | None) -> Vec2 | None:
+        """ẑ_C of the observer (of the instant it has reached), turned to time t."""
+        obs = self.observer
+        if obs is None or not self._observer_reported:
+            return None
+        if self._obs_cache[0] != obs.elapsed:
+            self._obs_cache = (obs.elapsed, obs.z_c, obs.inertia)
+        z_c = self._obs_cache[1]
+        if z_c is None or self._fed_k is None:
+            return z_c
+        then = self._theta_at(self._fed_k)
+        if then is None:
+            return z_c
+        # The observer's state is at the end of its last fed tick less its open block.
+        return rotate(z_c, self._theta - then + (omega_hat or 0.0) * obs.pending_s)
+
+    def _feed_interval(self, interval: Interval) -> None:
+        """Stages 9 and 11 over the ticks of one completed interval, with the team's mean inputs
+        (f̃, η̃) of the interval held over each of its ticks; a gap (unknown inputs) is bridged."""
+        cfg = self.cfg
+        assert self.ledger is not None
+        B = self.ledger.block_ticks
+        start, stop = (interval.first + 1) * B, (interval.last + 1) * B
+        if not interval.valid or interval.last - interval.first > cfg.ledger_max_gap:
+            self._bridge_gap(stop)
+            return
+        u = interval.mean
+        self._ledger_mean = u
+        f_total = (u[0], u[1])
+        lag = self._lag
+        for m in range(start, stop):
+            entry = lag[m % LAG_TICKS]
+            nxt = lag[(m + 1) % LAG_TICKS]
+            if entry is None or entry[0] != m or nxt is None or nxt[0] != m + 1:
+                self._bridge_gap(m + 1)
+                continue
+            _, t_m, _, rot_m, v_c = entry
+            dt_m = nxt[1] - t_m
+            if self._obs_start_t is not None and t_m >= self._obs_start_t:
+                obs = self.observer
+                if obs is None:
+                    obs = self.observer = self._new_observer(rot_m)
+                obs.step(self._omega_at.pop(t_m, None), nxt[3], u, dt_m)
+                if not self._observer_reported and obs.elapsed >= cfg.observer_min_s and \
+                        obs.inertia_rel_std < cfg.observer_report_std:
+                    self._observer_reported = True
+            else:
+                self._omega_at.pop(t_m, None)
+            if v_c is not None:
+                if self.mass is None:
+                    self.mass = self._new_mass()
+                prev = lag[(m - 1) % LAG_TICKS]
+                self.mass.update(v_c, f_total, t_m - prev[1] if prev is not None else dt_m)
+            self._fed_k = m + 1
+        if len(self._omega_at) > LAG_TICKS:
+            for key in sorted(self._omega_at)[:len(self._omega_at) - LAG_TICKS]:
+                del self._omega_at[key]
+
+    def _bridge_gap(self, to_k: int) -> None:
+        """Stages 9 and 11 skip to tick `to_k` over ticks whose team inputs are unknown."""
+        obs = self.observer
+        entry = self._lag[to_k % LAG_TICKS]
+        if obs is not None and isinstance(obs, KalmanCoMObserver) and entry is not None \
+                and entry[0] == to_k and self._fed_k is not None:
+            before = self._lag[self._fed_k % LAG_TICKS]
+            if before is not None and before[0] == self._fed_k:
+                obs.bridge_gap(entry[2] - before[2], entry[3], entry[1] - before[1])
+        if self.mass is not None and isinstance(self.mass, FilteredMassRegression):
+            self.mass.restart_block()
+        self._fed_k = to_k
 
     # -- helpers ---------------------------------------------------------------------------------
     def _advance_observer(self, obs: KalmanCoMObserver | ThesisCoMObserver, new_omega: bool,

@@ -100,7 +100,24 @@ class EstimatorConfig:
       mass_period_s  block length of the regression (sums over a block are exact).
       mass_min_s     regression time before m is reported.
 
-    Stages 7-8: consensus (`consensus`)
+    Stages 5, 7-8: team quantities (`team`)
+      "ledger"   (default) every agent floods its running sums of (f_i, η_i) and its edge vectors
+                 at block boundaries (ledger.py): f̃, η̃ are exact team sums over past intervals and
+                 ẑ_i the least-squares positions of the whole edge graph, whatever the delay, loss
+                 or partition; stages 9 and 11 run on those intervals, behind the tick, and their
+                 results are carried to the present (docs/delay-tolerance.md).
+      "consensus"  the thesis's iterations (stage 5 centroid, stages 7-8 dynamic consensus below),
+                 one per tick with the neighbours' newest states: exact only on an instantaneous
+                 network.
+      ledger_block_ticks   ticks per block of running sums (20 ms at 500 Hz).
+      ledger_window      blocks of running sums in each record: a block survives the loss of
+                         2·window - 1 consecutive relays on a hop.
+      ledger_relay_every ticks between relays of the ledger (every share otherwise has none).
+      ledger_max_gap     intervals longer than this many blocks (a partition) are not fed to the
+                         observer and the mass regression, which restart their rate and filter
+                         states after it instead.
+
+    Stages 7-8: consensus (`consensus`, with team "consensus")
       "first-order"  Zhu & Martínez's dynamic average consensus (thesis §5).
       "balanced"     the cascade above, made conservative under lost and late messages: each
                      edge's cumulative flux is shared and half the mismatch between its two
@@ -161,6 +178,12 @@ class EstimatorConfig:
     mass_period_s: float = 0.02
     mass_min_s: float = 3.0
 
+    team: str = "ledger"
+    ledger_block_ticks: int = 10
+    ledger_window: int = 4
+    ledger_relay_every: int = 5
+    ledger_max_gap: int = 8
+
     consensus: str = "balanced"
     consensus_order: int = 2
     pi_anchor: float = 0.02
@@ -175,6 +198,7 @@ class EstimatorConfig:
             "mass_method": ("filtered", "differenced"),
             "mass_friction": ("none", "viscous", "coulomb"),
             "consensus": ("first-order", "balanced", "pi"),
+            "team": ("ledger", "consensus"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -182,6 +206,8 @@ class EstimatorConfig:
                                  f"got {getattr(self, name)!r}")
         if not 1 <= self.consensus_order <= 6:
             raise ValueError("estimator consensus_order must be between 1 and 6")
+        if self.ledger_block_ticks < 1 or self.ledger_window < 1 or self.ledger_relay_every < 1:
+            raise ValueError("estimator ledger block, window and relay period must be at least 1")
         if self.ts <= 0:
             raise ValueError("estimator ts must be positive")
 
@@ -210,6 +236,7 @@ THESIS = EstimatorConfig(
     observer="thesis",
     mass_method="differenced",
     mass_friction="viscous",
+    team="consensus",
     consensus="first-order",
     consensus_order=1,
     centroid_balance=False,

@@ -70,6 +70,15 @@ class FilteredMassRegression:
         if self._block_t >= self.period_s * (1.0 - 1e-9):
             self._close_block(v_c)
 
+    def restart_block(self) -> None:
+        """Forget the open block (its inputs are unknown, e.g. a partition). The filtered relation
+        Δv_f = (1/m) f̃_f holds on any subset of blocks, so the regression carries on."""
+        self._v_start = None
+        self._block_t = 0.0
+        for row in self._block:
+            for j in range(self.p):
+                row[j] = 0.0
+
     def _close_block(self, v_end: Vec2) -> None:
         T = self._block_t
         alpha = math.exp(-T / self.tau_s)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from agents.estimator.ledger import Record
 from agents.estimator.planar import Vec2
 
 
@@ -54,6 +55,8 @@ class Share:
     zflux: with `centroid_balance`: its cumulative centroid flux Φ_(sender, j) toward each
            neighbour (aux["zphi<j>"])
     aux:   states of robust consensus variants (name -> floats)
+    ledger: team "ledger": the newest record of every agent the sender has heard of (its own
+           included), on relay ticks only (ledger.py)
     """
 
     sender: int
@@ -69,13 +72,14 @@ class Share:
     aux: dict[str, tuple[float, ...]] = field(default_factory=dict)
     flux: dict[int, tuple[float, ...]] = field(default_factory=dict)
     zflux: dict[int, Vec2] = field(default_factory=dict)
+    ledger: tuple[Record, ...] = ()
 
     def __init__(self, sender: int, k: int, t: float, vel: Vec2, deg: int,
                  zij: dict[int, Vec2 | None] | None = None, z: Vec2 | None = None,
                  consensus: tuple[tuple[float, ...], ...] = (), omega: float | None = None,
                  ready: int = 0, aux: dict[str, tuple[float, ...]] | None = None,
                  flux: dict[int, tuple[float, ...]] | None = None,
-                 zflux: dict[int, Vec2] | None = None) -> None:
+                 zflux: dict[int, Vec2] | None = None, ledger: tuple[Record, ...] = ()) -> None:
         self.sender = sender
         self.k = k
         self.t = t
@@ -89,6 +93,7 @@ class Share:
         self.aux = {} if aux is None else aux
         self.flux = {} if flux is None else flux
         self.zflux = {} if zflux is None else zflux
+        self.ledger = ledger
 
 
 @dataclass(slots=True, init=False)

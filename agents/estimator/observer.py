@@ -164,6 +164,26 @@ class KalmanCoMObserver(_Recovery):
                     row[j] *= scale[i] * scale[j]
         self.elapsed += dt
 
+    def bridge_gap(self, angle: float, omega: float, dt: float) -> None:
+        """Cross `dt` seconds whose inputs are unknown (a partition): z_C/J turns with the body by
+        `angle` (rad, from the agent's own ω̂), the parameters keep what they learnt, and ω restarts
+        from `omega` (rad/s) with no memory of its correlation with them."""
+        c, s = math.cos(angle), math.sin(angle)
+        x, P = self.x, self.P
+        x[0], x[1] = c * x[0] - s * x[1], s * x[0] + c * x[1]
+        for row in P:
+            row[0], row[1] = c * row[0] - s * row[1], s * row[0] + c * row[1]
+        P[0], P[1] = ([c * a - s * b for a, b in zip(P[0], P[1])],
+                      [s * a + c * b for a, b in zip(P[0], P[1])])
+        x[2] = omega
+        for j in range(self.n):
+            P[2][j] = P[j][2] = 0.0
+        P[2][2] = 10.0 * self.r
+        self._blk_t = self._blk_y = self._blk_ty = self._blk_rot = 0.0
+        self._blk_n = 0
+        self._blk_u = [0.0, 0.0, 0.0]
+        self.elapsed += dt
+
     @property
     def pending_s(self) -> float:
         """Time (s) from the state's instant to now: the part of the current block not yet run."""

@@ -1,0 +1,285 @@
+"""Team sums and team geometry that do not depend on the network: a flooded ledger of running sums.
+
+Stages 5, 7 and 8 need quantities of the whole team — the centroid offsets z_i (from every edge
+vector), f̃ = Σ f_i and η̃ = Σ η_i — and the thesis gets them by consensus iterations, one per tick,
+that mix a neighbour's state of tick k-d with one's own of tick k as if d were 1. Here each agent
+instead publishes *records* and relays the newest record of every other agent it has heard of
+(neighbour-only communication, docs/delay-tolerance.md):
+
+* a record of agent a at block b (ticks [bB, (b+1)B)) holds its **running sums**
+  S_a(b) = Σ_{m < (b+1)B} (f_a(m), η_a(m)) for its last `window` blocks, its raw edge vectors
+  ẑ_(a,j) at the block's last tick, and whether its edges are ready;
+* the team sum over the ticks between two blocks b0 < b1 is Σ_a (S_a(b1) - S_a(b0)), exact as soon
+  as every agent's record of both blocks has arrived, however late: a lost record is made up by any
+  later one that still carries the block in its window (running sums lose nothing), a late one only
+  delays the interval, a duplicate or an old one is ignored;
+* the centroid offsets are the least-squares positions of the team's edge graph,
+  ẑ_i = Σ_e c_e ē_e with ē_(a,b) = (ẑ_ab - ẑ_ba)/2 from both ends' values of the same tick and
+  c_e = x_a - x_b, x the i-th column of (L + 11ᵀ/n)⁻¹ (L the graph Laplacian): the fixed point of
+  Aragues et al.'s iteration (stage 5) computed directly instead of iterated.
+
+Sans-I/O and clock-free: records in, intervals and vectors out. The caller brings the vectors of
+past ticks to the present (rigid rotation), and feeds the downstream stages on the lagged intervals.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+from agents.estimator.planar import Vec2
+
+_MAX_BLOCKS = 1024  # blocks of running sums kept per agent while waiting for the rest
+
+_EDGE_BLOCKS = 64  # blocks of edge vectors kept per edge end, to pair both ends' of one block
+
+Sums = tuple[float, float, float]  # (Σ f_x N, Σ f_y N, Σ η N·m) over ticks: a running sum
+
+
+@dataclass(slots=True, init=False)
+class Record:
+    """What agent `origin` tells the team about block `block` (its newest complete block).
+
+    epoch: the first block of its running sums (a restarted agent starts a new epoch)
+    sums:  S(block), S(block-1), ... (newest first; at most `window` of them, none before epoch)
+    ready: its edges have learnt their lengths
+    edges: its raw edge vectors ẑ_(origin, j) (m, world frame) at the block's last tick
+    """
+
+    origin: int
+    block: int
+    epoch: int
+    sums: tuple[Sums, ...]
+    ready: bool
+    edges: dict[int, Vec2 | None]
+
+    def __init__(self, origin: int, block: int, epoch: int, sums: tuple[Sums, ...], ready: bool,
+                 edges: dict[int, Vec2 | None]) -> None:
+        self.origin = origin
+        self.block = block
+        self.epoch = epoch
+        self.sums = sums
+        self.ready = ready
+        self.edges = edges
+
+
+@dataclass(slots=True, init=False)
+class Interval:
+    """The team's sums over the blocks (first, last]: `total` Σ over agents and ticks of
+    (f_x, f_y, η), over `ticks` ticks; not `valid` when it can never be summed (an agent
+    restarted within it)."""
+
+    first: int
+    last: int
+    total: Sums
+    ticks: int
+    valid: bool = True
+
+    def __init__(self, first: int, last: int, total: Sums, ticks: int, valid: bool = True) -> None:
+        self.first = first
+        self.last = last
+        self.total = total
+        self.ticks = ticks
+        self.valid = valid
+
+    @property
+    def mean(self) -> Sums:
+        """(f̃_x, f̃_y, η̃) averaged over the interval's ticks (N, N, N·m)."""
+        n = self.ticks
+        return (self.total[0] / n, self.total[1] / n, self.total[2] / n)
+
+
+class Ledger:
+    """Agent `me`'s view of the team's records (n agents, blocks of `block_ticks` ticks)."""
+
+    __slots__ = ("_boundary", "_coeffs", "_edge_values", "_graph", "_own_epoch", "_own_hist",
+                 "_run", "_sums", "block_ticks", "latest", "me", "n", "rejected", "window")
+
+    def __init__(self, me: int, n_agents: int, *, block_ticks: int = 10, window: int = 4) -> None:
+        self.me = me
+        self.n = n_agents
+        self.block_ticks = block_ticks
+        self.window = window
+        self.latest: dict[int, Record] = {}
+        self.rejected = 0
+        self._sums: dict[int, dict[int, tuple[int, Sums]]] = {}  # origin -> block -> (epoch, S)
+        self._edge_values: dict[tuple[int, int], dict[int, Vec2 | None]] = {}  # (a, b) -> block
+        self._boundary: int | None = None
+        self._run: list[float] = [0.0, 0.0, 0.0]
+        self._own_epoch: int | None = None
+        self._own_hist: list[Sums] = []
+        self._graph: frozenset[tuple[int, int]] = frozenset()
+        self._coeffs: dict[tuple[int, int], float] = {}
+
+    # -- own contributions -------------------------------------------------------------------------
+    def add_own(self, k: int, f: Vec2, eta: float, ready: bool,
+                edges: dict[int, Vec2 | None]) -> Record | None:
+        """Tick k's own force f_i (N) and η_i (N·m); returns the own record when k ends a block."""
+        B = self.block_ticks
+        block = k // B
+        if self._own_epoch is None:
+            if k % B:
+                return None  # sums start on a block boundary
+            self._own_epoch = block
+        run = self._run
+        run[0] += f[0]
+        run[1] += f[1]
+        run[2] += eta
+        if k % B != B - 1:
+            return None
+        hist = self._own_hist
+        hist.insert(0, (run[0], run[1], run[2]))
+        del hist[self.window:]
+        record = Record(self.me, block, self._own_epoch, tuple(hist), ready, dict(edges))
+        self.merge((record,))
+        return record
+
+    # -- records from the team -----------------------------------------------------------------------
+    def merge(self, records: Iterable[Record]) -> bool:
+        """Take what is new in `records` (any order, duplicates, stale ones); True if anything was."""
+        changed = False
+        window = self.window
+        for rec in records:
+            a = rec.origin
+            have = self.latest.get(a)
+            if have is rec:
+                continue  # our own record relayed back, or a relay of one we have
+            if not rec.sums or len(rec.sums) > window or rec.block - len(rec.sums) + 1 < rec.epoch:
+                self.rejected += 1
+                continue
+            if have is None and len(self.latest) >= self.n:
+                self.rejected += 1  # more agents than the team has: not one of ours
+                continue
+            if have is None or (rec.epoch, rec.block) > (have.epoch, have.block):
+                self.latest[a] = rec
+                for j, e in rec.edges.items():
+                    values = self._edge_values.setdefault((a, j), {})
+                    values[rec.block] = e
+                    if len(values) > _EDGE_BLOCKS:
+                        del values[min(values)]
+                changed = True
+            table = self._sums.setdefault(a, {})
+            floor = self._boundary if self._boundary is not None else -1
+            for age, s in enumerate(rec.sums):
+                b = rec.block - age
+                if b >= floor and b not in table:
+                    table[b] = (rec.epoch, s)
+                    changed = True
+            if len(table) > _MAX_BLOCKS:  # an agent that stopped reporting holds everyone back
+                for old in sorted(table)[:len(table) - _MAX_BLOCKS]:
+                    del table[old]
+        return changed
+
+    def relay(self) -> tuple[Record, ...]:
+        """The newest record of every agent heard of (own included), to attach to a share."""
+        return tuple(self.latest.values())
+
+    @property
+    def team_ready(self) -> bool:
+        """Every one of the n agents has reported its edges ready."""
+        return len(self.latest) >= self.n and all(r.ready for r in self.latest.values())
+
+    # -- exact team sums -----------------------------------------------------------------------------
+    def intervals(self) -> list[Interval]:
+        """The intervals completed since the last call, in order."""
+        if len(self._sums) < self.n:
+            return []
+        tables = list(self._sums.values())
+        top = min(max(t) for t in tables if t) if all(tables) else None
+        if top is None:
+            return []
+        out: list[Interval] = []
+        b0 = self._boundary
+        start = (min(min(t) for t in tables) if b0 is None else b0 + 1)
+        for b in range(start, top + 1):
+            if not all(b in t for t in tables):
+                continue
+            if b0 is not None:
+                total = [0.0, 0.0, 0.0]
+                valid = True
+                for t in tables:
+                    first = t.get(b0)
+                    e1, s1 = t[b]
+                    if first is None or first[0] != e1:
+                        valid = False
+                        break
+                    s0 = first[1]
+                    total[0] += s1[0] - s0[0]
+                    total[1] += s1[1] - s0[1]
+                    total[2] += s1[2] - s0[2]
+                out.append(Interval(b0, b, (total[0], total[1], total[2]),
+                                    (b - b0) * self.block_ticks, valid))
+            b0 = b
+        if b0 is not None and b0 != self._boundary:
+            self._boundary = b0
+            for t in tables:
+                for old in [x for x in t if x < b0]:
+                    del t[old]
+        return out
+
+    # -- team geometry ---------------------------------------------------------------------------------
+    def edge_estimates(self) -> list[tuple[float, int, Vec2]]:
+        """(c_e, block, ē_e at that block's last tick) for every edge of the team's graph whose two
+        ends have reported the same block, newest such block: ẑ_i = Σ c_e ē_e once each ē_e is
+        brought to the present. Empty until the whole graph is known."""
+        if len(self.latest) < self.n:
+            return []
+        graph = frozenset((min(a, j), max(a, j)) for (a, j) in self._edge_values)
+        if graph != self._graph:
+            self._graph = graph
+            self._coeffs = centroid_coefficients(self.me, sorted(self.latest), graph)
+        out: list[tuple[float, int, Vec2]] = []
+        values = self._edge_values
+        for (a, b), c in self._coeffs.items():
+            ab, ba = values.get((a, b)), values.get((b, a))
+            if not ab or not ba:
+                return []
+            common = [blk for blk in ab if blk in ba and ab[blk] is not None and ba[blk] is not None]
+            if not common:
+                return []
+            blk = max(common)
+            e1, e2 = ab[blk], ba[blk]
+            assert e1 is not None and e2 is not None
+            out.append((c, blk, (0.5 * (e1[0] - e2[0]), 0.5 * (e1[1] - e2[1]))))
+        return out
+
+
+def centroid_coefficients(me: int, agents: Sequence[int],
+                          edges: Iterable[tuple[int, int]]) -> dict[tuple[int, int], float]:
+    """c_e for ẑ_me = Σ_e c_e z_e, z_(a,b) = p_a - p_b, e = (a, b) with a < b: the least-squares
+    positions of the graph with Σ p = 0 (the fixed point of stage 5). Unitless.
+
+    With L the Laplacian and x = (L + 11ᵀ/n)⁻¹ e_me, c_(a,b) = x_a - x_b (the 11ᵀ/n term adds the
+    same constant to every x, which cancels). An edge to an unknown agent is ignored."""
+    index = {a: pos for pos, a in enumerate(agents)}
+    n = len(agents)
+    if me not in index or n == 0:
+        return {}
+    known = [(a, b) for a, b in sorted(set(edges)) if a in index and b in index and a != b]
+    M = [[1.0 / n] * n for _ in range(n)]
+    for a, b in known:
+        ia, ib = index[a], index[b]
+        M[ia][ia] += 1.0
+        M[ib][ib] += 1.0
+        M[ia][ib] -= 1.0
+        M[ib][ia] -= 1.0
+    rhs = [0.0] * n
+    rhs[index[me]] = 1.0
+    x = _solve(M, rhs)
+    return {(a, b): x[index[a]] - x[index[b]] for a, b in known}
+
+
+def _solve(M: list[list[float]], rhs: list[float]) -> list[float]:
+    """Gaussian elimination with partial pivoting (M is small: one row per agent)."""
+    n = len(rhs)
+    a = [[*row, rhs[i]] for i, row in enumerate(M)]
+    for col in range(n):
+        piv = max(range(col, n), key=lambda r: abs(a[r][col]))
+        a[col], a[piv] = a[piv], a[col]
+        p = a[col][col]
+        for r in range(n):
+            if r != col and a[r][col]:
+                f = a[r][col] / p
+                for c in range(col, n + 1):
+                    a[r][c] -= f * a[col][c]
+    return [a[r][n] / a[r][r] for r in range(n)]
