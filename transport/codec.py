@@ -290,7 +290,7 @@ def _is_record(x: Any) -> bool:
     origin, block, epoch, ready, sums, edges = x
     return (_is_int(origin) and origin >= 1 and _is_int(block) and block >= 0
             and _is_int(epoch) and 0 <= epoch <= block and ready.__class__ is bool
-            and _is_float_list(sums) and 0 < len(sums) and len(sums) % 3 == 0
+            and _is_float_list(sums) and len(sums) > 0 and len(sums) % 3 == 0
             and _is_id_map_vec2(edges))
 
 

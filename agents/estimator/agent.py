@@ -46,6 +46,7 @@ LAG_TICKS = 2048  # how far stages 9 and 11 may run behind the tick with team "l
 _MISSING = object()
 _SHARE_ORDER = attrgetter("sender", "k")
 _ANCHOR_OMEGA_MIN = 0.2  # rad/s: below, z_i from velocities is too noisy to anchor on
+_OMEGA_SAMPLE_SPREAD_S = 0.1  # stage 6 averages the edges sampled within this of the newest
 _NO_EDGES: dict[int, Vec2 | None] = {}
 
 
@@ -56,12 +57,44 @@ class AgentEstimator:
     n_agents:   n, assumed known (f̃ = n f_mean, η̃ = n mean η)
     """
 
-    __slots__ = ("_fed_k", "_first_contact", "_hist", "_lag", "_ledger_mean", "_neighbour_set",
-                 "_obs_cache", "_obs_start_t", "_omega_at", "_theta",
-                 "_obs_queue", "_obs_time", "_observer_reported", "_omega_sample_t", "_u_prev",
-                 "centroid_balance", "cfg", "consensus", "counters", "edges", "edges_ready_at",
-                 "i", "k", "ledger", "mass", "n", "neighbours", "network_ready_at", "observer",
-                 "omega_raw", "omega_tracker", "ready_hops", "t", "views", "z")
+    __slots__ = (
+        "_fed_k",
+        "_fed_theta",
+        "_first_contact",
+        "_hist",
+        "_lag",
+        "_ledger_mean",
+        "_neighbour_set",
+        "_obs_cache",
+        "_obs_queue",
+        "_obs_start_t",
+        "_obs_time",
+        "_observer_reported",
+        "_omega_at",
+        "_omega_sample_t",
+        "_theta",
+        "_u_prev",
+        "centroid_balance",
+        "cfg",
+        "consensus",
+        "counters",
+        "edges",
+        "edges_ready_at",
+        "i",
+        "k",
+        "ledger",
+        "mass",
+        "n",
+        "neighbours",
+        "network_ready_at",
+        "observer",
+        "omega_raw",
+        "omega_tracker",
+        "ready_hops",
+        "t",
+        "views",
+        "z",
+    )
 
     def __init__(self, agent_id: int, neighbours: Iterable[int], n_agents: int,
                  config: EstimatorConfig) -> None:
@@ -87,7 +120,8 @@ class AgentEstimator:
         self._u_prev: tuple[float, float, float] | None = None
         self._obs_queue: deque[tuple[float, float, tuple[float, float, float], float]] = deque()
         self._obs_time = 0.0
-        self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
+        self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping,
+                                         config.omega_accel_hz)
         self.omega_raw: float | None = None
         self._omega_sample_t: float | None = None
         self.edges_ready_at: float | None = None
@@ -105,7 +139,8 @@ class AgentEstimator:
         self._lag: list[tuple[int, float, float, float, Vec2 | None] | None] = [None] * LAG_TICKS
         self._omega_at: dict[float, float] = {}  # stage-6 ω sample by its instant
         self._obs_start_t: float | None = None
-        self._fed_k: int | None = None  # last tick fed to stages 9 and 11
+        self._fed_k: int | None = None  # stages 9 and 11 have run up to this tick's instant,
+        self._fed_theta = 0.0  # when ∫ω̂ dt was this (rad)
         self._ledger_mean: tuple[float, float, float] | None = None
 
     # -- graph changes (live: a neighbour crashed, froze or came back) ---------------------------
@@ -373,7 +408,7 @@ class AgentEstimator:
 
         # Stages 4 and 6 per neighbour: raw edge vectors, per-edge ω.
         raw: dict[int, Vec2 | None] = {}
-        omegas = []
+        rates: list[tuple[float, float]] = []
         sample_t = None
         all_ready = bool(self.neighbours)
         for j in self.neighbours:
@@ -381,10 +416,14 @@ class AgentEstimator:
             raw[j] = edge.z_at(t)
             if not edge.ready:
                 all_ready = False
-            elif edge.omega is not None:
-                omegas.append(edge.omega)
+            elif edge.omega is not None and edge.last_t is not None:
+                rates.append((edge.last_t, edge.omega))
             if edge.last_t is not None and (sample_t is None or edge.last_t > sample_t):
                 sample_t = edge.last_t
+        # An edge whose samples stopped (cut, lost, or much later than the others) would hold
+        # the average at its old ω.
+        omegas = [w for when, w in rates if sample_t is not None and
+                  sample_t - when <= _OMEGA_SAMPLE_SPREAD_S]
         self._hist[k % HISTORY_TICKS] = (k, t, meas.vel, raw)
         new_omega = bool(omegas) and sample_t != self._omega_sample_t
         if new_omega and sample_t is not None:
@@ -478,11 +517,8 @@ class AgentEstimator:
         z_c = self._obs_cache[1]
         if z_c is None or self._fed_k is None:
             return z_c
-        then = self._theta_at(self._fed_k)
-        if then is None:
-            return z_c
         # The observer's state is at the end of its last fed tick less its open block.
-        return rotate(z_c, self._theta - then + (omega_hat or 0.0) * obs.pending_s)
+        return rotate(z_c, self._theta - self._fed_theta + (omega_hat or 0.0) * obs.pending_s)
 
     def _feed_interval(self, interval: Interval) -> None:
         """Stages 9 and 11 over the ticks of one completed interval, with the team's mean inputs
@@ -504,6 +540,7 @@ class AgentEstimator:
             if entry is None or entry[0] != m or nxt is None or nxt[0] != m + 1:
                 self._bridge_gap(m + 1)
                 continue
+            self._fed_theta = nxt[2]
             _, t_m, _, rot_m, v_c = entry
             dt_m = nxt[1] - t_m
             if self._obs_start_t is not None and t_m >= self._obs_start_t:
@@ -530,14 +567,13 @@ class AgentEstimator:
         """Stages 9 and 11 skip to tick `to_k` over ticks whose team inputs are unknown."""
         obs = self.observer
         entry = self._lag[to_k % LAG_TICKS]
-        if obs is not None and isinstance(obs, KalmanCoMObserver) and entry is not None \
-                and entry[0] == to_k and self._fed_k is not None:
-            before = self._lag[self._fed_k % LAG_TICKS]
-            if before is not None and before[0] == self._fed_k:
-                obs.bridge_gap(entry[2] - before[2], entry[3], entry[1] - before[1])
+        if entry is None or entry[0] != to_k:
+            return  # not in the history (yet): the next interval bridges
+        if obs is not None and isinstance(obs, KalmanCoMObserver) and self._fed_k is not None:
+            obs.bridge_gap(entry[2] - self._fed_theta, entry[3], 0.0)
         if self.mass is not None and isinstance(self.mass, FilteredMassRegression):
             self.mass.restart_block()
-        self._fed_k = to_k
+        self._fed_k, self._fed_theta = to_k, entry[2]
 
     # -- helpers ---------------------------------------------------------------------------------
     def _advance_observer(self, obs: KalmanCoMObserver | ThesisCoMObserver, new_omega: bool,
