@@ -5,6 +5,7 @@ does to the records, and the estimator's accuracy through delay, jitter, loss an
 from __future__ import annotations
 
 import random
+from itertools import pairwise
 
 import pytest
 
@@ -58,7 +59,7 @@ def test_team_sums_are_exact_under_loss_reordering_and_duplicates(seed: int) -> 
         assert iv.ticks == hi - lo
         assert iv.total == pytest.approx(exact, abs=1e-9)
     # Consecutive intervals tile the ticks: nothing counted twice, nothing skipped.
-    for a, b in zip(intervals, intervals[1:]):
+    for a, b in pairwise(intervals):
         assert b.first == a.last
 
 
