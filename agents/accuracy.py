@@ -13,6 +13,7 @@ from agents.scoring import worst
 from agents.simulate import simulate_load
 from hardware.sim.load import LoadParams
 from topologies import load_topology
+from transport.faults import FaultPlan
 
 NOISE_FREE_TARGETS = {"omega": 1e-3, "z": 2e-3, "z_c": 5e-3, "J": 0.01, "m": 0.01, "v_c": 5e-3}
 NOISY_TARGETS = {"omega": 8e-3, "z": 5e-3, "z_c": 0.015, "J": 0.05, "m": 0.05, "v_c": 0.02}
@@ -36,12 +37,20 @@ def case_params(topology: str, load: str | int) -> tuple[object, LoadParams]:
     return topo, params
 
 
+# How the benchmarks print each quantity: symbol, scale from SI, unit.
+UNITS = {"omega": ("ω", 1e3, "mrad/s"), "z": ("z_i", 1e3, "mm"), "z_c": ("z_C", 1e3, "mm"),
+         "J": ("J", 100, "%"), "m": ("m", 100, "%"), "v_c": ("v_C", 1e3, "mm/s")}
+
+
 def run_case(topology: str, load: str | int, noise: float, preset: str = "default",
-             duration_s: float = 60.0, seed: int = 7) -> dict[str, float]:
-    """Worst agent's error per quantity over the last 5 s."""
+             duration_s: float = 60.0, seed: int = 7, plan: FaultPlan | None = None,
+             window_s: float = 5.0) -> dict[str, float]:
+    """Worst agent's error per quantity over the last `window_s` s, through the network `plan`
+    (ideal by default)."""
     topo, params = case_params(topology, load)
     run = simulate_load(params, topo.agents, duration_s=duration_s, rate_hz=500.0,  # type: ignore[attr-defined]
                         vel_noise_std=noise, seed=seed)
-    result = replay(run.ticks, topo, get_preset(preset), truths=run.truths)  # type: ignore[arg-type]
+    result = replay(run.ticks, topo, get_preset(preset), plan=plan, truths=run.truths,  # type: ignore[arg-type]
+                    window_s=window_s)
     assert result.windows is not None
     return worst(result.windows.values(), "max" if noise == 0 else "rms")

@@ -10,10 +10,14 @@ from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.accuracy import CASES, NOISE_FREE_TARGETS, NOISY_TARGETS, case_params, run_case
-
-UNITS = {"omega": ("ω", 1e3, "mrad/s"), "z": ("z_i", 1e3, "mm"), "z_c": ("z_C", 1e3, "mm"),
-         "J": ("J", 100, "%"), "m": ("m", 100, "%"), "v_c": ("v_C", 1e3, "mm/s")}
+from agents.accuracy import (
+    CASES,
+    NOISE_FREE_TARGETS,
+    NOISY_TARGETS,
+    UNITS,
+    case_params,
+    run_case,
+)
 
 
 def main() -> None:

@@ -11,16 +11,8 @@ from __future__ import annotations
 import argparse
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.estimator import preset
-from agents.replay import replay
-from agents.scoring import worst
-from agents.simulate import simulate_load
-from hardware.sim.load import LoadParams
-from topologies import load_topology
+from agents.accuracy import UNITS, run_case
 from transport.faults import FaultPlan, GilbertElliott, LinkFaults, Partition
-
-UNITS = {"omega": ("ω", 1e3, "mrad/s"), "z": ("z_i", 1e3, "mm"), "z_c": ("z_C", 1e3, "mm"),
-         "J": ("J", 100, "%"), "m": ("m", 100, "%"), "v_c": ("v_C", 1e3, "mm/s")}
 
 # (topology, load, σ_v, description, faults, partition)
 CASES = [
@@ -47,18 +39,12 @@ CASES = [
 
 def run(case: tuple, estimator: str) -> dict[str, float]:
     topology, load, noise, _, faults, partition = case
-    topo = load_topology(topology)
-    params = LoadParams.rospo() if load == "rospo" else LoadParams.random(int(load), topo.n)
-    sim = simulate_load(params, topo.agents, duration_s=60.0, rate_hz=500.0, vel_noise_std=noise,
-                        seed=7)
     parts = ()
     if partition is not None:
         at, until, cut = partition
         parts = (Partition(at=at, until=until, cut=frozenset(frozenset(c) for c in cut)),)
     plan = FaultPlan(default=faults, partitions=parts, seed=3)
-    result = replay(sim.ticks, topo, preset(estimator), plan=plan, truths=sim.truths)
-    assert result.windows is not None
-    return worst(result.windows.values(), "max" if noise == 0 else "rms")
+    return run_case(topology, load, noise, estimator, plan=plan)
 
 
 def main() -> None:

@@ -9,13 +9,8 @@ from itertools import pairwise
 
 import pytest
 
-from agents.accuracy import NOISE_FREE_TARGETS
-from agents.estimator import preset
+from agents.accuracy import NOISE_FREE_TARGETS, run_case
 from agents.estimator.ledger import Ledger, centroid_coefficients
-from agents.replay import replay
-from agents.scoring import ErrorWindow, estimate_errors
-from agents.simulate import simulate_load
-from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport.faults import FaultPlan, GilbertElliott, LinkFaults, Partition
 
@@ -109,23 +104,9 @@ def test_centroid_coefficients_recover_the_centroid_offsets(topology: str) -> No
         assert (x, y) == pytest.approx((p[me][0] - gx, p[me][1] - gy), abs=1e-9)
 
 
-def _worst_after(topology: str, load: str | int, plan: FaultPlan, since: float,
-                 duration: float = 60.0) -> dict[str, float]:
-    topo = load_topology(topology)
-    params = LoadParams.rospo() if load == "rospo" else LoadParams.random(int(load), topo.n)
-    run = simulate_load(params, topo.agents, duration_s=duration, rate_hz=500.0, seed=7)
-    windows = {i: ErrorWindow(since) for i in topo.agents}
-    index = {a: pos for pos, a in enumerate(topo.agents)}
-
-    def score(e) -> None:
-        windows[e.agent].add(e.t, estimate_errors(e, run.truths[e.k], index[e.agent]))
-
-    replay(run.ticks, topo, preset("default"), plan=plan, on_estimate=score)
-    worst: dict[str, float] = {}
-    for w in windows.values():
-        for q, v in w.max().items():
-            worst[q] = max(worst.get(q, 0.0), v)
-    return worst
+def _worst_after(topology: str, load: str | int, plan: FaultPlan, since: float) -> dict[str, float]:
+    """Worst agent's maximum error per quantity from `since` to the end of a 60 s noise-free run."""
+    return run_case(topology, load, 0.0, plan=plan, window_s=60.0 - since)
 
 
 # Twice the noise-free targets (the issue's bound under faults). ω, from the newest edge samples

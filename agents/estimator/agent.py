@@ -120,8 +120,7 @@ class AgentEstimator:
         self._u_prev: tuple[float, float, float] | None = None
         self._obs_queue: deque[tuple[float, float, tuple[float, float, float], float]] = deque()
         self._obs_time = 0.0
-        self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping,
-                                         config.omega_accel_hz)
+        self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
         self.omega_raw: float | None = None
         self._omega_sample_t: float | None = None
         self.edges_ready_at: float | None = None
@@ -208,8 +207,6 @@ class AgentEstimator:
         heard: list[tuple[float, Share]] = []
         terms = []
         terms_views: list[tuple[float, Vec2, Vec2, Share]] = []
-        omegas = []
-        sample_t = None
         all_ready = deg > 0
         hops = self.n
         for j in self.neighbours:
@@ -217,10 +214,6 @@ class AgentEstimator:
             e_raw = raw[j] = edge.z_at(t)
             if not edge.ready:
                 all_ready = False
-            elif edge.omega is not None:
-                omegas.append(edge.omega)
-            if edge.last_t is not None and (sample_t is None or edge.last_t > sample_t):
-                sample_t = edge.last_t
             view = self.views.get(j)
             if view is None:
                 hops = 0
@@ -275,12 +268,7 @@ class AgentEstimator:
             log.info("agent %d joined a running network: ẑ_i taken from a neighbour", self.i)
         z = self.z if self.z is not None else ZERO
 
-        # Stage 6: ω from the edges, when they brought a new sample.
-        new_omega = bool(omegas) and sample_t != self._omega_sample_t
-        if new_omega and sample_t is not None:
-            self.omega_raw = sum(omegas) / len(omegas)
-            self._omega_sample_t = sample_t
-            self.omega_tracker.update(sample_t, self.omega_raw)
+        new_omega, sample_t = self._rate_sample()
         omega_hat = self.omega_tracker.at(t)
 
         # Stages 7-8: dynamic average consensus of (f_i, η_i), η_i = ẑ_i⊥ᵀ f_i + τ_i.
@@ -406,31 +394,13 @@ class AgentEstimator:
         rate = omega_prev if omega_prev is not None else 0.0
         self._theta += rate * dt
 
-        # Stages 4 and 6 per neighbour: raw edge vectors, per-edge ω.
-        raw: dict[int, Vec2 | None] = {}
-        rates: list[tuple[float, float]] = []
-        sample_t = None
-        all_ready = bool(self.neighbours)
-        for j in self.neighbours:
-            edge = self.edges[j]
-            raw[j] = edge.z_at(t)
-            if not edge.ready:
-                all_ready = False
-            elif edge.omega is not None and edge.last_t is not None:
-                rates.append((edge.last_t, edge.omega))
-            if edge.last_t is not None and (sample_t is None or edge.last_t > sample_t):
-                sample_t = edge.last_t
-        # An edge whose samples stopped (cut, lost, or much later than the others) would hold
-        # the average at its old ω.
-        omegas = [w for when, w in rates if sample_t is not None and
-                  sample_t - when <= _OMEGA_SAMPLE_SPREAD_S]
+        # Stage 4: raw edge vectors; stage 6: ω from the edges, when they brought a new sample.
+        raw = {j: self.edges[j].z_at(t) for j in self.neighbours}
+        all_ready = bool(self.neighbours) and all(self.edges[j].ready for j in self.neighbours)
         self._hist[k % HISTORY_TICKS] = (k, t, meas.vel, raw)
-        new_omega = bool(omegas) and sample_t != self._omega_sample_t
-        if new_omega and sample_t is not None:
-            self.omega_raw = sum(omegas) / len(omegas)
-            self._omega_sample_t = sample_t
+        new_omega, sample_t = self._rate_sample()
+        if new_omega and sample_t is not None and self.omega_raw is not None:
             self._omega_at[sample_t] = self.omega_raw
-            self.omega_tracker.update(sample_t, self.omega_raw)
         omega_hat = self.omega_tracker.at(t)
 
         # Stage 5: the least-squares centroid of the team's edge graph, carried to this tick.
@@ -454,18 +424,20 @@ class AgentEstimator:
         if centroid_ok and self._obs_start_t is None:
             self._obs_start_t = t
 
-        # Stage 9 (observer) and 11 (mass) behind the tick, on the completed intervals.
-        z_c = self._reported_com(t, omega_hat)
-        v_c = com_velocity(meas.vel, omega_hat, z, z_c) \
-            if z_c is not None and omega_hat is not None else None
-        self._lag[k % LAG_TICKS] = (k, t, self._theta, omega_hat if omega_hat is not None else 0.0,
-                                    v_c)
+        # Stages 9 (observer) and 11 (mass) behind the tick, on the completed intervals; then
+        # stage 10 with what they know now (v̂_C joins this tick's history entry).
+        rate_now = omega_hat if omega_hat is not None else 0.0
+        self._lag[k % LAG_TICKS] = (k, t, self._theta, rate_now, None)
         self.k, self.t = k, t
         if own is not None or changed:
             for interval in ledger.intervals():
                 self._feed_interval(interval)
-        z_c = self._reported_com(t, omega_hat)
+        z_c = self._reported_com(omega_hat)
         J = self._obs_cache[2] if z_c is not None else None
+        v_c = com_velocity(meas.vel, omega_hat, z, z_c) \
+            if z_c is not None and omega_hat is not None else None
+        if v_c is not None:
+            self._lag[k % LAG_TICKS] = (k, t, self._theta, rate_now, v_c)
         m = self.mass.mass if self.mass is not None and self.mass.elapsed >= cfg.mass_min_s \
             else None
 
@@ -483,6 +455,24 @@ class AgentEstimator:
             eta=mean[2] if mean is not None and centroid_ok else None,
             d={j: self.edges[j].d for j in self.neighbours}, phase=phase)
         return share, estimate
+
+    def _rate_sample(self) -> tuple[bool, float | None]:
+        """Stage 6: when the edges brought a new sample, their mean ω (`omega_raw`) into the
+        tracker. Only edges sampled within _OMEGA_SAMPLE_SPREAD_S of the newest count: one whose
+        samples stopped (cut, lost, far later than the others) would hold the mean at its old ω.
+        Returns (new sample?, its instant)."""
+        edges = [self.edges[j] for j in self.neighbours]
+        sample_t = max((e.last_t for e in edges if e.last_t is not None), default=None)
+        if sample_t is None or sample_t == self._omega_sample_t:
+            return False, sample_t
+        omegas = [e.omega for e in edges if e.ready and e.omega is not None and e.last_t is not None
+                  and sample_t - e.last_t <= _OMEGA_SAMPLE_SPREAD_S]
+        if not omegas:
+            return False, sample_t
+        self.omega_raw = sum(omegas) / len(omegas)
+        self._omega_sample_t = sample_t
+        self.omega_tracker.update(sample_t, self.omega_raw)
+        return True, sample_t
 
     def _theta_at(self, k: int) -> float | None:
         entry = self._lag[k % LAG_TICKS]
@@ -507,8 +497,8 @@ class AgentEstimator:
             y += c * (sa * e[0] + ca * e[1])
         return (x, y)
 
-    def _reported_com(self, t: float, omega_hat: float | None) -> Vec2 | None:
-        """ẑ_C of the observer (of the instant it has reached), turned to time t."""
+    def _reported_com(self, omega_hat: float | None) -> Vec2 | None:
+        """ẑ_C of the observer (of the instant it has reached), turned to this tick."""
         obs = self.observer
         if obs is None or not self._observer_reported:
             return None
@@ -570,7 +560,7 @@ class AgentEstimator:
         if entry is None or entry[0] != to_k:
             return  # not in the history (yet): the next interval bridges
         if obs is not None and isinstance(obs, KalmanCoMObserver) and self._fed_k is not None:
-            obs.bridge_gap(entry[2] - self._fed_theta, entry[3], 0.0)
+            obs.bridge_gap(entry[2] - self._fed_theta, entry[3])
         if self.mass is not None and isinstance(self.mass, FilteredMassRegression):
             self.mass.restart_block()
         self._fed_k, self._fed_theta = to_k, entry[2]

@@ -69,9 +69,6 @@ class EstimatorConfig:
       omega_filter_hz    natural frequency of the α-β tracking filter on the averaged per-edge ω
                          (0: no filter, as the thesis). Lower: less noise, more lag when ω̈ ≠ 0.
       omega_damping      its damping ratio.
-      omega_accel_hz     natural frequency of the second α-β filter whose ω̇ carries ω̂ from the
-                         newest (on a late network, old) sample to the tick (omega.py); 0: the
-                         tracker's own ω̇. Lower: less noise times the delay, more lag of ω̇.
 
     Stage 9: observer of z_C and J (`observer`)
       "kalman"  (default) the thesis's observer structure (eq. 5.10) on the linear time-varying model
@@ -161,7 +158,6 @@ class EstimatorConfig:
 
     omega_filter_hz: float = 5.0
     omega_damping: float = 0.8
-    omega_accel_hz: float = 0.0
 
     observer: str = "kalman"
     observer_ke: float = 1.0

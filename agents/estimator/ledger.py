@@ -24,10 +24,13 @@ past ticks to the present (rigid rotation), and feeds the downstream stages on t
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from agents.estimator.planar import Vec2
+
+log = logging.getLogger(__name__)
 
 _MAX_BLOCKS = 1024  # blocks of running sums kept per agent while waiting for the rest
 
@@ -93,7 +96,8 @@ class Ledger:
     """Agent `me`'s view of the team's records (n agents, blocks of `block_ticks` ticks)."""
 
     __slots__ = ("_boundary", "_coeffs", "_edge_values", "_graph", "_own_epoch", "_own_hist",
-                 "_run", "_sums", "block_ticks", "latest", "me", "n", "rejected", "window")
+                 "_paired", "_run", "_sums", "block_ticks", "latest", "me", "n", "rejected",
+                 "window")
 
     def __init__(self, me: int, n_agents: int, *, block_ticks: int = 10, window: int = 4) -> None:
         self.me = me
@@ -108,8 +112,10 @@ class Ledger:
         self._run: list[float] = [0.0, 0.0, 0.0]
         self._own_epoch: int | None = None
         self._own_hist: list[Sums] = []
-        self._graph: frozenset[tuple[int, int]] = frozenset()
-        self._coeffs: dict[tuple[int, int], float] = {}
+        # (a, b), a < b -> (newest block both ends reported, ē_ab = (ẑ_ab - ẑ_ba)/2 of it)
+        self._paired: dict[tuple[int, int], tuple[int, Vec2]] = {}
+        self._graph: set[tuple[int, int]] = set()
+        self._coeffs: dict[tuple[int, int], float] | None = None  # None: graph changed
 
     # -- own contributions -------------------------------------------------------------------------
     def add_own(self, k: int, f: Vec2, eta: float, ready: bool,
@@ -145,18 +151,16 @@ class Ledger:
             if have is rec:
                 continue  # our own record relayed back, or a relay of one we have
             if not rec.sums or len(rec.sums) > window or rec.block - len(rec.sums) + 1 < rec.epoch:
-                self.rejected += 1
+                self._reject(rec, f"{len(rec.sums)} block sums for a window of {window} "
+                                  f"from epoch {rec.epoch}")
                 continue
             if have is None and len(self.latest) >= self.n:
-                self.rejected += 1  # more agents than the team has: not one of ours
+                self._reject(rec, f"a {self.n + 1}th agent in a team of {self.n}")
                 continue
             if have is None or (rec.epoch, rec.block) > (have.epoch, have.block):
                 self.latest[a] = rec
                 for j, e in rec.edges.items():
-                    values = self._edge_values.setdefault((a, j), {})
-                    values[rec.block] = e
-                    if len(values) > _EDGE_BLOCKS:
-                        del values[min(values)]
+                    self._add_edge_value(a, j, rec.block, e)
                 changed = True
             table = self._sums.setdefault(a, {})
             floor = self._boundary if self._boundary is not None else -1
@@ -169,6 +173,12 @@ class Ledger:
                 for old in sorted(table)[:len(table) - _MAX_BLOCKS]:
                     del table[old]
         return changed
+
+    def _reject(self, rec: Record, reason: str) -> None:
+        self.rejected += 1
+        if self.rejected == 1 or self.rejected % 1000 == 0:  # a bad peer relays every 5th tick
+            log.warning("agent %d: record of agent %d rejected (%d so far): %s", self.me,
+                        rec.origin, self.rejected, reason)
 
     def relay(self) -> tuple[Record, ...]:
         """The newest record of every agent heard of (own included), to attach to a share."""
@@ -218,29 +228,39 @@ class Ledger:
         return out
 
     # -- team geometry ---------------------------------------------------------------------------------
+    def _add_edge_value(self, a: int, j: int, block: int, e: Vec2 | None) -> None:
+        """a's raw ẑ_aj of `block`; pairs it with j's ẑ_ja of the same block (stage 4)."""
+        key = (a, j) if a < j else (j, a)
+        if key not in self._graph:
+            self._graph.add(key)
+            self._coeffs = None
+        values = self._edge_values.setdefault((a, j), {})
+        values[block] = e
+        if len(values) > _EDGE_BLOCKS:
+            del values[min(values)]
+        other = self._edge_values.get((j, a), {}).get(block)
+        if e is None or other is None:
+            return
+        have = self._paired.get(key)
+        if have is None or block > have[0]:
+            mine, theirs = (e, other) if a < j else (other, e)
+            self._paired[key] = (block, (0.5 * (mine[0] - theirs[0]), 0.5 * (mine[1] - theirs[1])))
+
     def edge_estimates(self) -> list[tuple[float, int, Vec2]]:
-        """(c_e, block, ē_e at that block's last tick) for every edge of the team's graph whose two
-        ends have reported the same block, newest such block: ẑ_i = Σ c_e ē_e once each ē_e is
-        brought to the present. Empty until the whole graph is known."""
+        """(c_e, block, ē_e at that block's last tick) for every edge of the team's graph, of the
+        newest block both its ends reported: ẑ_i = Σ c_e ē_e once each ē_e is brought to the
+        present. Empty until the whole graph is known."""
         if len(self.latest) < self.n:
             return []
-        graph = frozenset((min(a, j), max(a, j)) for (a, j) in self._edge_values)
-        if graph != self._graph:
-            self._graph = graph
-            self._coeffs = centroid_coefficients(self.me, sorted(self.latest), graph)
+        if self._coeffs is None:
+            self._coeffs = centroid_coefficients(self.me, sorted(self.latest), self._graph)
         out: list[tuple[float, int, Vec2]] = []
-        values = self._edge_values
-        for (a, b), c in self._coeffs.items():
-            ab, ba = values.get((a, b)), values.get((b, a))
-            if not ab or not ba:
+        paired = self._paired
+        for edge, c in self._coeffs.items():
+            both = paired.get(edge)
+            if both is None:
                 return []
-            common = [blk for blk in ab if blk in ba and ab[blk] is not None and ba[blk] is not None]
-            if not common:
-                return []
-            blk = max(common)
-            e1, e2 = ab[blk], ba[blk]
-            assert e1 is not None and e2 is not None
-            out.append((c, blk, (0.5 * (e1[0] - e2[0]), 0.5 * (e1[1] - e2[1]))))
+            out.append((c, both[0], both[1]))
         return out
 
 

@@ -164,8 +164,8 @@ class KalmanCoMObserver(_Recovery):
                     row[j] *= scale[i] * scale[j]
         self.elapsed += dt
 
-    def bridge_gap(self, angle: float, omega: float, dt: float) -> None:
-        """Cross `dt` seconds whose inputs are unknown (a partition): z_C/J turns with the body by
+    def bridge_gap(self, angle: float, omega: float) -> None:
+        """Cross a stretch whose inputs are unknown (a partition): z_C/J turns with the body by
         `angle` (rad, from the agent's own ω̂), the parameters keep what they learnt, and ω restarts
         from `omega` (rad/s) with no memory of its correlation with them."""
         c, s = math.cos(angle), math.sin(angle)
@@ -182,7 +182,6 @@ class KalmanCoMObserver(_Recovery):
         self._blk_t = self._blk_y = self._blk_ty = self._blk_rot = 0.0
         self._blk_n = 0
         self._blk_u = [0.0, 0.0, 0.0]
-        self.elapsed += dt
 
     @property
     def pending_s(self) -> float:

@@ -20,30 +20,19 @@ class RateTracker:
     """α-β tracking filter on ω (rad/s) with natural frequency `natural_hz` and damping `damping`.
 
     `natural_hz = 0` passes the measurement through unfiltered (the thesis's choice).
-
-    Extrapolation. `at(t)` carries the last corrected ω forward by an ω̇ estimate. On a late
-    network the newest ω sample is a delay d old and the α-β filter's own ω̇, noisy at its
-    bandwidth (∝ ω_n^1.5), would put that noise times d into ω̂. With `accel_hz` > 0 the slope comes
-    from a second α-β filter of that (lower) natural frequency on the same samples: its ω̇ lags a
-    slowly varying ω̇ by a fraction (f/f_a)² and carries (accel_hz/natural_hz)^1.5 of the noise.
-    On an instantaneous network d is one tick and the choice does not matter.
     """
 
-    def __init__(self, natural_hz: float, damping: float, accel_hz: float = 0.0) -> None:
+    def __init__(self, natural_hz: float, damping: float) -> None:
         self.wn = 2.0 * math.pi * natural_hz
         self.zeta = damping
         self.t: float | None = None
         self.rate = 0.0
         self.accel = 0.0
-        self.wn_slow = 2.0 * math.pi * accel_hz
-        self.slow_rate = 0.0
-        self.slow_accel = 0.0
 
     def update(self, t: float, measured: float) -> None:
         """Correct with a measurement of ω taken at time t (s)."""
         if self.t is None or self.wn == 0.0:
             self.t, self.rate, self.accel = t, measured, 0.0
-            self.slow_rate, self.slow_accel = measured, 0.0
             return
         dt = t - self.t
         if dt <= 0.0:
@@ -54,15 +43,9 @@ class RateTracker:
         wdt = min(self.wn * dt, 1.0)
         self.rate += 2.0 * self.zeta * wdt * nu
         self.accel += wdt * wdt / dt * nu
-        if self.wn_slow:
-            self.slow_rate += self.slow_accel * dt
-            nu = measured - self.slow_rate
-            wdt = min(self.wn_slow * dt, 1.0)
-            self.slow_rate += 2.0 * self.zeta * wdt * nu
-            self.slow_accel += wdt * wdt / dt * nu
 
     def at(self, t: float) -> float | None:
         """ω̂ extrapolated to time t."""
         if self.t is None:
             return None
-        return self.rate + (self.slow_accel if self.wn_slow else self.accel) * (t - self.t)
+        return self.rate + self.accel * (t - self.t)
