@@ -418,9 +418,10 @@ class AgentEstimator:
         own = ledger.add_own(k, f, eta_i, self.edges_ready_at is not None, raw)
         if self.network_ready_at is None and ledger.team_ready:
             self.network_ready_at = t
-        team_ready = self.network_ready_at is not None
-        self.ready_hops = self.n if team_ready else (1 if self.edges_ready_at is not None else 0)
-        centroid_ok = team_ready and t - self.network_ready_at >= cfg.centroid_settle_s
+        ready_at = self.network_ready_at
+        self.ready_hops = self.n if ready_at is not None else \
+            (1 if self.edges_ready_at is not None else 0)
+        centroid_ok = ready_at is not None and t - ready_at >= cfg.centroid_settle_s
         if centroid_ok and self._obs_start_t is None:
             self._obs_start_t = t
 
