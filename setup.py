@@ -20,7 +20,7 @@ from glob import glob
 from setuptools import setup
 
 HOT = [*sorted(glob("agents/estimator/*.py")), "transport/network.py",
-       "agents/agent_process.py", "agents/wire.py", "agents/latency.py",
+       "agents/apps/agent_process.py", "agents/formats/wire.py", "agents/runtime/latency.py",
        "transport/inbox.py", "transport/bridge.py", "transport/codec.py"]
 # Not transport/faults.py: compiled frozen dataclasses cannot be pickled (mypyc/mypyc#1213), and
 # a sweep started with the spawn method (macOS) pickles fault plans.

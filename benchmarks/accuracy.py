@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.accuracy import (
+from agents.runtime.accuracy import (
     CASES,
     NOISE_FREE_TARGETS,
     NOISY_TARGETS,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.accuracy import UNITS, run_case
+from agents.runtime.accuracy import UNITS, run_case
 from transport.faults import FaultPlan, GilbertElliott, LinkFaults, Partition
 
 # (topology, load, σ_v, description, faults, partition)

@@ -31,7 +31,7 @@ SHOWN = {"omega": ("ω", "mrad/s", 1e3), "z": ("z_i", "mm", 1e3), "z_c": ("z_C",
 def one_run(duration_s: float, run: int) -> bool:
     with tempfile.TemporaryDirectory() as d:
         summary = Path(d) / "run.json"
-        cmd = [sys.executable, "-m", "agents.cli", "up", "--topology", "line4", "--rig", "rospo",
+        cmd = [sys.executable, "-m", "agents", "up", "--topology", "line4", "--rig", "rospo",
                "--rig-config", str(ROOT / "deploy" / "rig" / "emulated.toml"), "--arm",
                "--duration", f"{duration_s}s", "--summary", str(summary),
                "--namespace", f"emubench{run}", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"]

@@ -21,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from agents.recording import read_recording
+from agents.formats.recording import read_recording
 from transport.session import free_tcp_port
 
 
@@ -33,7 +33,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         summary, record, offline = Path(d) / "run.json", Path(d) / "run.mcap", Path(d) / "off.csv"
         ns = "bench"
-        base = [sys.executable, "-m", "agents.cli", "up", "--topology", args.topology,
+        base = [sys.executable, "-m", "agents", "up", "--topology", args.topology,
                 "--duration", f"{args.duration}s", "--summary", str(summary), "--namespace", ns]
         subprocess.run([*base, "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], check=True,
                        capture_output=True)
@@ -60,7 +60,7 @@ def main() -> None:
         p99 = [(e["latency_ms"] or {}).get("p99") or 0 for e in s["agents"].values()]
         print(f"\nwith --record: late ticks {max(late):.2f} % (worst agent), latency p99 "
               f"{max(p99):.2f} ms, supervisor CPU {100 * s.get('supervisor_cpu_s', 0) / args.duration:.1f} %")
-        subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(record), "--topology",
+        subprocess.run([sys.executable, "-m", "agents", "replay", str(record), "--topology",
                         args.topology, "--out", str(offline)], check=True, capture_output=True)
         off: dict[tuple[int, int], list[str]] = {}
         for line in offline.read_text().splitlines()[1:]:

@@ -24,8 +24,8 @@ from pathlib import Path
 
 from agents.estimator import agent as agent_mod
 from agents.estimator import centroid, consensus, edge, mass, observer, omega, preset
-from agents.replay import replay
-from agents.simulate import simulate_load
+from agents.runtime.replay import replay
+from agents.runtime.simulate import simulate_load
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 
@@ -47,10 +47,10 @@ STAGES = [
 def cli_run(seconds: float, noise: float) -> tuple[float, int]:
     with tempfile.TemporaryDirectory() as d:
         meas, est = Path(d) / "meas.csv", Path(d) / "est.csv"
-        subprocess.run([sys.executable, "-m", "agents.cli", "sim", str(meas), "--duration",
+        subprocess.run([sys.executable, "-m", "agents", "sim", str(meas), "--duration",
                         f"{seconds}s", "--noise", str(noise)], check=True, capture_output=True)
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(meas), "--out",
+        subprocess.run([sys.executable, "-m", "agents", "replay", str(meas), "--out",
                         str(est)], check=True, capture_output=True)
         elapsed = time.perf_counter() - t0
         rows = sum(1 for _ in est.open()) - 1

@@ -50,8 +50,8 @@ from typing import Any
 
 import zenoh
 
-from agents.processes import PARENT_ENV, supervisor_gone
 from hardware.backend import RigBackend, RigTick
+from hardware.processes import PARENT_ENV, supervisor_gone
 from hardware.ticker import PeriodicThread
 from transport import codec, keys
 from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive

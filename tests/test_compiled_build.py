@@ -33,7 +33,7 @@ def python(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedP
 
 def run(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
     """`agents ...` from the compiled install, or (`source`) from the checkout's .py files."""
-    return python(["-m", "agents.cli", *args], cwd, source=source)
+    return python(["-m", "agents.apps.cli", *args], cwd, source=source)
 
 
 def which_build(cwd: Path, *, source: bool) -> str:

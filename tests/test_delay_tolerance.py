@@ -9,8 +9,8 @@ from itertools import pairwise
 
 import pytest
 
-from agents.accuracy import NOISE_FREE_TARGETS, run_case
 from agents.estimator.ledger import Ledger, centroid_coefficients
+from agents.runtime.accuracy import NOISE_FREE_TARGETS, run_case
 from topologies import load_topology
 from transport.faults import FaultPlan, GilbertElliott, LinkFaults, Partition
 

@@ -11,7 +11,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
-from agents.accuracy import CASES, NOISE_FREE_TARGETS, NOISY_TARGETS, run_case
+from agents.runtime.accuracy import CASES, NOISE_FREE_TARGETS, NOISY_TARGETS, run_case
 
 
 @pytest.fixture(scope="module")

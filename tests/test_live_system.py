@@ -16,7 +16,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from agents.recording import read_config, read_recording
+from agents.formats.recording import read_config, read_recording
 from transport.session import free_tcp_port, open_session, peer_config
 
 pytestmark = pytest.mark.slow
@@ -28,7 +28,7 @@ def start_up(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, str, str, Pa
     endpoint = f"tcp/127.0.0.1:{port}"
     logs = tmp_path / "logs"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "agents.cli", "up", "--listen", endpoint, "--namespace", ns,
+        [sys.executable, "-m", "agents", "up", "--listen", endpoint, "--namespace", ns,
          "--logs", str(logs), *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return proc, ns, endpoint, logs
@@ -44,7 +44,7 @@ def children_of(ns: str) -> list[int]:
             cmd = (entry / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        if ns.encode() in cmd and b"agents.cli" in cmd:
+        if ns.encode() in cmd and b"agents" in cmd:
             pids.append(int(entry.name))
     return pids
 
@@ -102,7 +102,7 @@ def test_up_end_to_end_and_replay_of_the_recording(tmp_path: Path) -> None:
                 and not msg.get("final"):
             live[msg["k"]] = msg
     est = tmp_path / "offline.csv"
-    done = subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(record), "--out",
+    done = subprocess.run([sys.executable, "-m", "agents", "replay", str(record), "--out",
                            str(est)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     rows = [line.split(",") for line in est.read_text().splitlines()[1:]]
@@ -184,7 +184,7 @@ def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_pat
     wait_until_ticking(endpoint, ns)
     time.sleep(1.0)
     changed = subprocess.run(
-        [sys.executable, "-m", "agents.cli", "faults", "set", "--link", "3->4", "--drop", "1",
+        [sys.executable, "-m", "agents", "faults", "set", "--link", "3->4", "--drop", "1",
          "--namespace", ns, "--connect", endpoint], capture_output=True, text=True, timeout=60)
     assert changed.returncode == 0, changed.stderr
     _, err = proc.communicate(timeout=180)
@@ -197,7 +197,7 @@ def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_pat
     # links the live change did not touch (same seed, same messages, judged on rig time).
     offline_summary = tmp_path / "offline.json"
     done = subprocess.run(
-        [sys.executable, "-m", "agents.cli", "replay", str(record), "--drop", "0.2", "--delay",
+        [sys.executable, "-m", "agents", "replay", str(record), "--drop", "0.2", "--delay",
          "6ms", "--jitter", "2ms", "--seed", "5", "--summary", str(offline_summary)],
         capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

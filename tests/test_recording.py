@@ -1,4 +1,4 @@
-"""MCAP recordings (agents.recording): write, read back, metadata, schemas, killed writers."""
+"""MCAP recordings (agents.formats.recording): write, read back, metadata, schemas, killed writers."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from agents import recording
-from agents.recording import Recorder, read_metadata, read_recording, record_from_zenoh
+from agents.formats import recording
+from agents.formats.recording import Recorder, read_metadata, read_recording, record_from_zenoh
 from transport import codec, keys
 from transport.bridge import Publisher, declare_alive
 from transport.session import (
@@ -260,7 +260,7 @@ def test_flush_policy_by_time_and_by_count(tmp_path):
 
 KILLED_WRITER = """
 import sys, time
-from agents.recording import Recorder
+from agents.formats.recording import Recorder
 from transport import codec
 rec = Recorder(sys.argv[1], {"run": "killed"}, flush_interval_s=0.05, flush_every=10**9)
 last = -1

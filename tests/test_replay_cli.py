@@ -12,7 +12,7 @@ import pytest
 
 
 def agents(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "agents", *args], capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -1,4 +1,4 @@
-"""Reports (agents.report, `agents report`): from a recording written with the Recorder, from a
+"""Reports (agents.apps.report, `agents report`): from a recording written with the Recorder, from a
 run summary, from a sweep directory; bad sources."""
 
 from __future__ import annotations
@@ -14,11 +14,8 @@ import typer
 from png_check import assert_png
 from typer.testing import CliRunner
 
-from agents.cli_sweep import report
-from agents.estimator import preset
-from agents.recording import Recorder
-from agents.replay import replay
-from agents.report import (
+from agents.apps.cli_sweep import report
+from agents.apps.report import (
     ReportError,
     link_series,
     make_report,
@@ -28,10 +25,13 @@ from agents.report import (
     truth_of,
     windowed_loss,
 )
-from agents.scoring import QUANTITIES, estimate_errors
-from agents.simulate import simulate_load
-from agents.summary import estimate_dict
-from agents.sweep import SimulatedInput, SweepError, SweepSpec, run_sweep
+from agents.apps.sweep import SimulatedInput, SweepError, SweepSpec, run_sweep
+from agents.estimator import preset
+from agents.formats.recording import Recorder
+from agents.formats.summary import estimate_dict
+from agents.runtime.replay import replay
+from agents.runtime.scoring import QUANTITIES, estimate_errors
+from agents.runtime.simulate import simulate_load
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport import codec, keys

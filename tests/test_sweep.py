@@ -1,4 +1,4 @@
-"""Fault sweeps (agents.sweep, `agents sweep`): a tiny grid in real worker processes, resuming,
+"""Fault sweeps (agents.apps.sweep, `agents sweep`): a tiny grid in real worker processes, resuming,
 failures, determinism, realised loss, CSV input, plots and the README."""
 
 from __future__ import annotations
@@ -18,11 +18,8 @@ import typer
 from png_check import assert_png
 from typer.testing import CliRunner
 
-from agents.cli_sweep import sweep
-from agents.csvfiles import write_measurements, write_truth
-from agents.scoring import QUANTITIES
-from agents.simulate import simulate_load
-from agents.sweep import (
+from agents.apps.cli_sweep import sweep
+from agents.apps.sweep import (
     COLUMNS,
     TARGETS,
     ConvergenceTracker,
@@ -34,6 +31,9 @@ from agents.sweep import (
     run_sweep,
     tolerated,
 )
+from agents.formats.csvfiles import write_measurements, write_truth
+from agents.runtime.scoring import QUANTITIES
+from agents.runtime.simulate import simulate_load
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport.fault_spec import FaultSpecError

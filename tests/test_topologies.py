@@ -111,7 +111,7 @@ def test_topology_build_is_validated() -> None:
 
 
 def _agents(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "agents", *args], capture_output=True,
                           text=True, timeout=60)
 
 

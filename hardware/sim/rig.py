@@ -11,7 +11,7 @@ Two profiles (:class:`~hardware.sim.platform.PlatformProfile`):
 ``ideal`` (default) — the offline load model, exactly: no friction, no actuator limits or lag, no
     noise. The platform is advanced with :meth:`PlatformPhysics.step_forces` (the requested forces
     themselves, no rotor/servo round trip), one RigidLoad step of 1/rate_hz per tick, so a run
-    reproduces ``RigidLoad`` + ``Excitation`` (and ``agents.simulate.simulate_load``) bit for bit.
+    reproduces ``RigidLoad`` + ``Excitation`` (and ``agents.runtime.simulate.simulate_load``) bit for bit.
     Measurement of agent i at tick k: the force applied over [t_k, t_k+1) and the exact
     contact-point velocity at t_k.
 

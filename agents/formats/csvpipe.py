@@ -16,8 +16,8 @@ from collections.abc import Iterator, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 
-from agents.csvfiles import DataError, EstimateWriter, Tick, read_measurement_ticks
 from agents.estimator.messages import Estimate, Measurement
+from agents.formats.csvfiles import DataError, EstimateWriter, Tick, read_measurement_ticks
 
 BATCH_TICKS = 250
 BATCH_ROWS = 2000

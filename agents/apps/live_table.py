@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from rich.table import Table
 
-from agents.processes import ManagedProcess
-from agents.run_state import RunState
+from agents.formats.run_state import RunState
+from hardware.processes import ManagedProcess
 
 
 def _f(x: float | None, fmt: str = ".3g") -> str:

@@ -8,9 +8,9 @@ noise, the RMS with it (the foundation issue's definition).
 from __future__ import annotations
 
 from agents.estimator import preset as get_preset
-from agents.replay import replay
-from agents.scoring import worst
-from agents.simulate import simulate_load
+from agents.runtime.replay import replay
+from agents.runtime.scoring import worst
+from agents.runtime.simulate import simulate_load
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport.faults import FaultPlan

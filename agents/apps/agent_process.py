@@ -42,9 +42,9 @@ from typing import Any
 
 from agents.estimator import AgentEstimator, EstimatorConfig, preset
 from agents.estimator.messages import Share
-from agents.latency import LatencyHistogram
-from agents.processes import supervisor_gone
-from agents.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
+from agents.formats.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
+from agents.runtime.latency import LatencyHistogram
+from hardware.processes import supervisor_gone
 from topologies import Topology
 from transport import keys
 from transport.bridge import Publisher, Received, declare_alive

@@ -11,8 +11,8 @@ import random
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from agents.csvfiles import Tick
 from agents.estimator.messages import Measurement
+from agents.formats.csvfiles import Tick
 from hardware.sim.excitation import Excitation, ExcitationProfile
 from hardware.sim.load import LoadParams, RigidLoad, Truth
 

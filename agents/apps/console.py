@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from agents.estimator.messages import Estimate
-from agents.scoring import QUANTITIES, ErrorWindow
+from agents.runtime.scoring import QUANTITIES, ErrorWindow
 
 err_console = Console(stderr=True)
 if not err_console.is_terminal:

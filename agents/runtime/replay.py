@@ -13,10 +13,10 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
-from agents.csvfiles import Tick
 from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Share
-from agents.scoring import ErrorWindow, estimate_errors
+from agents.formats.csvfiles import Tick
+from agents.runtime.scoring import ErrorWindow, estimate_errors
 from hardware.sim.load import Truth
 from topologies import Topology
 from transport.faults import FaultPlan, LinkStats

@@ -121,4 +121,4 @@ async def stop_all(children: Sequence[ManagedProcess], *, grace_s: float = 3.0,
 
 def cli_argv(*args: str) -> list[str]:
     """`agents <args>` run with this interpreter (works from a checkout and an install)."""
-    return [sys.executable, "-m", "agents.cli", *args]
+    return [sys.executable, "-m", "agents", *args]

@@ -21,11 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.console import err_console
-from agents.live_table import live_table
-from agents.processes import ManagedProcess, cli_argv, describe_exit, stop_all
-from agents.run_state import RunState
-from agents.summary import write_summary
+from agents.apps.console import err_console
+from agents.apps.live_table import live_table
+from agents.formats.run_state import RunState
+from agents.formats.summary import write_summary
+from hardware.processes import ManagedProcess, cli_argv, describe_exit, stop_all
 from topologies import Topology
 from transport import codec, keys
 from transport.bridge import Publisher, Received, subscribe_to_queue, watch_alive
@@ -221,7 +221,7 @@ class Supervisor:
             stop_pub = Publisher(session, keys.stop_key(o.namespace), "stop")
             recording = None
             if o.record is not None:
-                from agents.recording import record_from_zenoh
+                from agents.formats.recording import record_from_zenoh
                 recording = record_from_zenoh(session, o.namespace, o.record,
                                               {k: json.dumps(v) if not isinstance(v, str) else v
                                                for k, v in self.config_record().items()})
@@ -308,7 +308,7 @@ class Supervisor:
 
     # -- the end -----------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
-        from agents.summary import agent_entry
+        from agents.formats.summary import agent_entry
 
         st = self.state
         agents: dict[str, Any] = {}
@@ -339,7 +339,7 @@ class Supervisor:
                 "supervisor_cpu_s": time.process_time()}
 
     def _print_end(self) -> None:
-        from agents.console import estimates_table
+        from agents.apps.console import estimates_table
 
         final = {a: v.estimate for a, v in self.state.views.items() if v.estimate is not None}
         if final:

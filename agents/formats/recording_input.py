@@ -11,10 +11,10 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-from agents.csvfiles import DataError, Tick
 from agents.estimator.messages import Measurement
-from agents.recording import RecordingError, read_recording
-from agents.run_state import truth_from_wire
+from agents.formats.csvfiles import DataError, Tick
+from agents.formats.recording import RecordingError, read_recording
+from agents.formats.run_state import truth_from_wire
 from hardware.sim.load import Truth
 
 log = logging.getLogger(__name__)

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.estimator.messages import Estimate
-from agents.scoring import estimate_errors
-from agents.wire import estimate_from_wire
+from agents.formats.wire import estimate_from_wire
+from agents.runtime.scoring import estimate_errors
 from hardware.sim.load import Truth
 
 TRUTH_HISTORY = 2000  # ticks of truth kept for pairing (4 s at 500 Hz)

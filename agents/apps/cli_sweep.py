@@ -1,4 +1,4 @@
-"""`agents sweep` and `agents report` (DESIGN.md, "CLI (contract)"); registered in agents.cli.
+"""`agents sweep` and `agents report` (DESIGN.md, "CLI (contract)"); registered in agents.apps.cli.
 
 Bad values raise ValueError / FaultSpecError / SweepError / ReportError with one line naming the
 option; the main CLI prints it without a traceback.
@@ -14,8 +14,8 @@ from typing import Annotated
 
 import typer
 
-from agents import cli_options as opt
-from agents.console import err_console, progress_bar
+from agents.apps import cli_options as opt
+from agents.apps.console import err_console, progress_bar
 from transport.fault_spec import FaultSpecError, parse_burst, parse_duration, parse_probability
 
 log = logging.getLogger(__name__)
@@ -83,7 +83,7 @@ def sweep(
 ) -> None:
     """Run a grid of network fault settings × seeds offline (one replay per cell, in parallel),
     then plot error against loss rate and delay and write a README with the tolerated values."""
-    from agents.sweep import CsvInput, SimulatedInput, SweepError, SweepSpec, run_sweep
+    from agents.apps.sweep import CsvInput, SimulatedInput, SweepError, SweepSpec, run_sweep
 
     if seeds < 1:
         raise SweepError(f"--seeds must be at least 1, got {seeds}")
@@ -133,7 +133,7 @@ def report(
 ) -> None:
     """Plot a run (estimates against truth, errors, consensus signals, phases, links) or a sweep,
     with report.md linking the plots and tabulating final estimates and errors."""
-    from agents.report import make_report
+    from agents.apps.report import make_report
 
     started = time.perf_counter()
     page = make_report(source, out)

@@ -12,8 +12,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from agents import cli_options as opt
-from agents.console import err_console, estimates_table, progress_bar
+from agents.apps import cli_options as opt
+from agents.apps.console import err_console, estimates_table, progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +27,7 @@ app.add_typer(topo_app, name="topo")
 
 
 def _register_sweep_commands() -> None:
-    from agents.cli_sweep import report, sweep
+    from agents.apps.cli_sweep import report, sweep
 
     app.command()(sweep)
     app.command()(report)
@@ -35,8 +35,8 @@ def _register_sweep_commands() -> None:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean bad input, reported in one line without a traceback."""
-    from agents.csvfiles import DataError
-    from agents.replay import ReplayError
+    from agents.formats.csvfiles import DataError
+    from agents.runtime.replay import ReplayError
     from topologies import TopologyError
     from transport.fault_spec import FaultSpecError
     from transport.session import TransportError
@@ -106,8 +106,8 @@ def sim(
     seed: opt.SeedOpt = 1,
 ) -> None:
     """Simulate the load model and write a measurement CSV (and its ground truth)."""
-    from agents.csvfiles import write_measurements, write_truth
-    from agents.simulate import simulate_load
+    from agents.formats.csvfiles import write_measurements, write_truth
+    from agents.runtime.simulate import simulate_load
 
     topo = opt.topology(topology)
     params = opt.load_params(load, topo.n)
@@ -166,12 +166,12 @@ def replay(
 ) -> None:
     """Run one estimator per agent offline, on a virtual clock, neighbours' messages through an
     in-process network with the given faults (ideal: one tick late)."""
-    from agents.csvfiles import read_truth
-    from agents.csvpipe import BackgroundEstimateWriter, BackgroundTicks
-    from agents.replay import ReplayError
-    from agents.replay import replay as run_replay
-    from agents.simulate import simulate_load
-    from agents.summary import agent_entry, write_summary
+    from agents.formats.csvfiles import read_truth
+    from agents.formats.csvpipe import BackgroundEstimateWriter, BackgroundTicks
+    from agents.formats.summary import agent_entry, write_summary
+    from agents.runtime.replay import ReplayError
+    from agents.runtime.replay import replay as run_replay
+    from agents.runtime.simulate import simulate_load
 
     topo = opt.topology(topology)
     cfg = opt.estimator_config(estimator, rate, consensus)
@@ -190,7 +190,7 @@ def replay(
     elif input is None:
         raise ReplayError("give a measurement CSV or MCAP file, or --generate")
     elif input.suffix == ".mcap":
-        from agents.recording_input import read_recorded_run
+        from agents.formats.recording_input import read_recorded_run
 
         recorded, recorded_truth = read_recorded_run(input, topo.agents)
         ticks, total = iter(recorded), len(recorded)
@@ -309,7 +309,7 @@ def up(
 ) -> None:
     """Run the live system: a Zenoh router, the hardware process (simulated rig by default) and
     one process per agent, with a live table; stop cleanly at --duration or on Ctrl-C."""
-    from agents.supervisor import UpOptions, run_up
+    from agents.apps.supervisor import UpOptions, run_up
     from transport.keys import validate_namespace
 
     topo = opt.topology(topology)
@@ -363,8 +363,8 @@ def agent(
                                                 "every N ticks (shares go every tick).")] = 5,
 ) -> None:
     """One agent process (what `agents up` starts; run it by hand for multi-host set-ups)."""
-    from agents.agent_process import AgentOptions
-    from agents.agent_process import main as agent_main
+    from agents.apps.agent_process import AgentOptions
+    from agents.apps.agent_process import main as agent_main
 
     topo = opt.topology(topology)
     if i not in topo.agents:

@@ -3,7 +3,7 @@
 Grid: loss rate (Bernoulli ``drop``) × constant ``delay``, optionally × ``jitter`` × jitter
 ``distribution`` × Gilbert–Elliott ``burst`` × estimator variant, × seeds. Every cell applies the
 same :class:`~transport.faults.LinkFaults` to every directed link (DESIGN.md, "Faults"), seeded
-with the cell's seed, and replays (:func:`agents.replay.replay`) either the simulated load
+with the cell's seed, and replays (:func:`agents.runtime.replay.replay`) either the simulated load
 (:class:`SimulatedInput`; the seed also draws the velocity noise) or a given measurement CSV and
 its ground truth (:class:`CsvInput`).
 
@@ -58,14 +58,14 @@ from itertools import product
 from pathlib import Path
 from typing import Any
 
-from agents.cli_options import load_params
-from agents.console import UNITS
-from agents.csvfiles import Tick, read_measurement_ticks, read_truth
+from agents.apps.cli_options import load_params
+from agents.apps.console import UNITS
 from agents.estimator import PRESETS, EstimatorConfig
-from agents.replay import replay
-from agents.scoring import QUANTITIES, estimate_errors, worst
-from agents.simulate import simulate_load
-from agents.summary import agent_entry, write_summary
+from agents.formats.csvfiles import Tick, read_measurement_ticks, read_truth
+from agents.formats.summary import agent_entry, write_summary
+from agents.runtime.replay import replay
+from agents.runtime.scoring import QUANTITIES, estimate_errors, worst
+from agents.runtime.simulate import simulate_load
 from hardware.sim.load import Truth
 from topologies import Topology, load_topology
 from transport.faults import DISTRIBUTIONS, FaultPlan, GilbertElliott, LinkFaults, LinkStats
@@ -101,7 +101,7 @@ class SweepError(ValueError):
 
 @dataclass(frozen=True)
 class SimulatedInput:
-    """The simulated load (`agents.simulate`): `load` 'rospo' or 'random:SEED', `duration_s`
+    """The simulated load (`agents.runtime.simulate`): `load` 'rospo' or 'random:SEED', `duration_s`
     seconds, white contact-velocity noise of std `noise` m/s per axis (drawn with the cell's seed)."""
 
     load: str = "rospo"

@@ -2,7 +2,7 @@
 
 SOURCE is one of
 
-- a recording (``run.mcap``, layout in :mod:`agents.recording`): per quantity (ω, ẑ_i, ẑ_C, J, m,
+- a recording (``run.mcap``, layout in :mod:`agents.formats.recording`): per quantity (ω, ẑ_i, ẑ_C, J, m,
   v_C) every agent's estimate against the truth over time, the errors over time (log scale), the
   consensus signals (f̃, η̃), each agent's phase timeline, the measurements, the rig status, the
   network as the agents saw it (latency, stale neighbour messages), each directed link's loss,
@@ -11,9 +11,9 @@ SOURCE is one of
 - a run summary (``summary.json``, DESIGN.md "Run summary"): the final estimates and errors per
   agent (table and bar chart) and the link statistics;
 - a sweep directory (``sweep.json`` + ``runs.csv``): the sweep's plots and page again
-  (:func:`agents.sweep.render_sweep`), the page named ``report.md``.
+  (:func:`agents.apps.sweep.render_sweep`), the page named ``report.md``.
 
-Errors are those of :mod:`agents.scoring`: absolute for ω, ẑ_i, ẑ_C, v_C, relative for J and m,
+Errors are those of :mod:`agents.runtime.scoring`: absolute for ω, ẑ_i, ẑ_C, v_C, relative for J and m,
 each estimate against the truth of the same tick. Time series are thinned to at most
 :data:`MAX_POINTS` evenly spaced samples per line (the last one kept) so plotting a long run
 stays fast; phase timelines use every sample. Recorded messages are validated with the codec's
@@ -35,12 +35,12 @@ from typing import Any
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from agents.console import UNITS
+from agents.apps.console import UNITS
+from agents.apps.sweep import LABELS, TARGETS, load_sweep, render_sweep
 from agents.estimator.messages import Estimate
-from agents.recording import CONFIG_METADATA, SUMMARY_METADATA, read_metadata, read_recording
-from agents.scoring import QUANTITIES, estimate_errors
-from agents.summary import estimate_dict
-from agents.sweep import LABELS, TARGETS, load_sweep, render_sweep
+from agents.formats.recording import CONFIG_METADATA, SUMMARY_METADATA, read_metadata, read_recording
+from agents.formats.summary import estimate_dict
+from agents.runtime.scoring import QUANTITIES, estimate_errors
 from hardware.sim.load import Truth
 from transport import codec
 
