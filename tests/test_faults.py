@@ -376,9 +376,9 @@ def test_partition_cuts_exactly_in_interval_both_directions() -> None:
 
 def test_live_update_applies_from_its_time() -> None:
     plan = FaultPlan(seed=1)
-    updated = plan.with_update({"drop": 1.0}, at=5.0)
+    updated = plan.with_update(parse_fault_change({"drop": 1.0}), at=5.0)
     assert plan.changes == ()  # plans are values: the original is untouched
-    assert not updated.is_ideal and plan.with_update({"drop": 0}, at=1.0).is_ideal
+    assert not updated.is_ideal and plan.with_update(parse_fault_change({"drop": 0}), at=1.0).is_ideal
     assert updated.link(1, 2, 4.999) == LinkFaults()
     assert updated.link(1, 2, 5.0).drop == 1.0
     assert updated.link(1, 2).drop == 1.0
@@ -400,17 +400,17 @@ def test_change_scopes_override_and_reset() -> None:
     )
     assert plan.link(1, 2).drop == 0.5 and plan.link(2, 1).drop == 0.1
     # every-link change wins over per-link overrides of the same key, keeps the others
-    p = plan.with_update({"drop": 0.3}, at=1.0)
+    p = plan.with_update(parse_fault_change({"drop": 0.3}), at=1.0)
     assert p.link(1, 2, 2.0) == LinkFaults(drop=0.3, delay=0.01)
     assert p.link(2, 1, 2.0) == LinkFaults(drop=0.3)
     # a link change in both directions
-    p = p.with_update({"between": [2, 3], "jitter": "1ms"}, at=3.0)
+    p = p.with_update(parse_fault_change({"between": [2, 3], "jitter": "1ms"}), at=3.0)
     assert p.link(2, 3).jitter == p.link(3, 2).jitter == 0.001
     assert p.link(1, 2).jitter == 0.0
     # reset a link: back to the default; reset everything: ideal
-    p = p.with_update({"from": 1, "to": 2, "reset": True}, at=4.0)
+    p = p.with_update(parse_fault_change({"from": 1, "to": 2, "reset": True}), at=4.0)
     assert p.link(1, 2) == LinkFaults(drop=0.3)
-    p = p.with_update({"reset": True}, at=5.0)
+    p = p.with_update(parse_fault_change({"reset": True}), at=5.0)
     assert p.link(2, 3) == LinkFaults() and p.link(1, 2) == LinkFaults()
     assert p.link(2, 3, 4.5).jitter == 0.001  # history is kept
     assert len(p.changes) == 4
@@ -420,7 +420,7 @@ def test_plan_to_dict_is_json_and_round_trips() -> None:
     plan = plan_from_dict(
         {**_toml(DESIGN_EXAMPLE), "change": [{"at": "20s", "from": 3, "to": 4, "delay": "1ms"}]},
         seed=9,
-    ).with_update({"between": [1, 2], "duplicate": 0.2}, at=25.0)
+    ).with_update(parse_fault_change({"between": [1, 2], "duplicate": 0.2}), at=25.0)
     data = json.loads(json.dumps(plan.to_dict()))
     assert plan_from_dict(data) == plan
     assert data["seed"] == 9
@@ -551,7 +551,7 @@ def test_live_change_form_travels_and_applies() -> None:
     with pytest.raises(FaultSpecError, match="unsupported version"):
         parse_fault_change({"v": 2, "drop": 0.1})
     with pytest.raises(FaultSpecError, match="unknown key"):
-        FaultPlan().with_update({"speed": 1}, at=0.0)
+        FaultPlan().with_update(parse_fault_change({"speed": 1}), at=0.0)
 
 
 # --- the in-process network ------------------------------------------------------------------
@@ -625,7 +625,7 @@ def test_network_delays_duplicates_drops_and_updates() -> None:
 
 def test_fast_path_after_faulty_period_keeps_order() -> None:
     # in-flight messages from a delayed period are not overtaken once the link becomes ideal
-    plan = FaultPlan(default=LinkFaults(delay=0.05)).with_update({"reset": True}, at=1.0)
+    plan = FaultPlan(default=LinkFaults(delay=0.05)).with_update(parse_fault_change({"reset": True}), at=1.0)
     link = LinkModel(plan, 1, 2)
     assert link.transmit(0.99) == [pytest.approx(1.04)]
     assert link.transmit(1.0) == [pytest.approx(1.04)]

@@ -395,17 +395,12 @@ class FaultPlan:
 
     # -- updates -------------------------------------------------------------------------------
 
-    def with_update(self, spec: FaultChange | Mapping[str, Any], at: float) -> FaultPlan:
+    def with_update(self, spec: FaultChange, at: float) -> FaultPlan:
         """A copy with ``spec`` applied from time ``at`` (s) on, recorded in ``changes``.
 
-        ``spec`` is a :class:`FaultChange` or its dict form (parsed by ``fault_spec``; it raises
-        ``FaultSpecError`` for bad input). Messages sent before ``at`` keep their fate.
+        User input becomes a :class:`FaultChange` in ``fault_spec.parse_fault_change`` (which
+        raises ``FaultSpecError`` for bad input). Messages sent before ``at`` keep their fate.
         """
-        if not isinstance(spec, FaultChange):
-            # fault_spec imports this module: import at call time.
-            from transport.fault_spec import parse_fault_change
-
-            spec = parse_fault_change(spec)
         if not math.isfinite(at):
             raise ValueError(f"change time must be finite, got {at!r}")
         log.info("fault change at %.6f s: %s", at, spec.describe())

@@ -16,8 +16,7 @@ from __future__ import annotations
 import heapq
 import logging
 from collections import deque
-from collections.abc import Iterable, Mapping
-from typing import Any
+from collections.abc import Iterable
 
 from transport.faults import FaultChange, FaultPlan, LinkModel, LinkStats
 
@@ -123,7 +122,7 @@ class InProcessNetwork:
             return len(self._inbox[dst])
         return sum(len(box) for box in self._inbox.values())
 
-    def update(self, spec: FaultChange | Mapping[str, Any], at: float) -> None:
+    def update(self, spec: FaultChange, at: float) -> None:
         """Apply a live fault change from time ``at`` (s) on; in-flight messages keep their fate."""
         self._plan = self._plan.with_update(spec, at)
         for model in self._links.values():

@@ -9,11 +9,11 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 from agents.estimator.messages import Estimate, Measurement
+from agents.runtime.tick import Tick
 from hardware.sim.load import Truth
 
 MEAS_COLUMNS = ("t", "agent", "fx", "fy", "vx", "vy")
@@ -23,15 +23,6 @@ EST_COLUMNS = ("t", "agent", "omega", "zx", "zy", "zcx", "zcy", "J", "m", "vcx",
 
 class DataError(ValueError):
     """A measurement or truth file that cannot be used; one line, naming the row."""
-
-
-@dataclass(slots=True)
-class Tick:
-    """All agents' measurements of one tick."""
-
-    k: int
-    t: float
-    by_agent: dict[int, Measurement]
 
 
 def _float(text: str, what: str, where: str) -> float:

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Share
-from agents.formats.csvfiles import Tick
 from agents.runtime.scoring import ErrorWindow, estimate_errors
+from agents.runtime.tick import Tick
 from hardware.sim.load import Truth
 from topologies import Topology
 from transport.faults import FaultPlan, LinkStats

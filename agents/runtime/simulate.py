@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from agents.estimator.messages import Measurement
-from agents.formats.csvfiles import Tick
+from agents.runtime.tick import Tick
 from hardware.sim.excitation import Excitation, ExcitationProfile
 from hardware.sim.load import LoadParams, RigidLoad, Truth
 
