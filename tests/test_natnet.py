@@ -1,4 +1,4 @@
-"""The NatNet codec against real Motive captures (shared/data/natnet) and its own builders."""
+"""The NatNet codec against real Motive captures (tests/data/natnet) and its own builders."""
 
 from __future__ import annotations
 
@@ -44,11 +44,7 @@ from hardware.rospo.natnet import (
     parse_packet,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "natnet"
-pytestmark = pytest.mark.skipif(
-    not (DATA / "expected_values.json").is_file(),
-    reason=f"NatNet reference captures not found at {DATA}",
-)
+DATA = Path(__file__).parent / "data" / "natnet"  # tests/data/README.md: origin and licences
 
 F32_REL = 1e-6  # expected values are float32 printed to ~7 significant digits
 
@@ -734,7 +730,7 @@ def v3(*xs: float) -> tuple[float, float, float]:
 
 
 def sample_frame(version: tuple[int, int], precision: bool = True) -> FrameOfData:
-    """A frame holding exactly the fields ``version`` carries (NATNET.md's layout table)."""
+    """A frame holding exactly the fields ``version`` carries (the layout table of docs/natnet.md)."""
     v = version
     params = v >= (2, 6)
 

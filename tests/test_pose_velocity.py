@@ -26,7 +26,7 @@ from hardware.rospo.emulated_motive import z_up_to_y_up
 from hardware.rospo.mocap import rigid_body_frame
 from hardware.rospo.natnet import FrameOfData, parse_packet
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "natnet"
+DATA = Path(__file__).parent / "data" / "natnet"  # tests/data/README.md
 RATE_HZ = 120.0
 
 
@@ -336,10 +336,6 @@ def test_differentiator_arguments_and_min_samples() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(
-    not (DATA / "python_natnet/derived/traffic_udp_datagrams.jsonl").is_file(),
-    reason=f"NatNet session capture not found under {DATA}",
-)
 def test_stationary_capture_speed_distribution() -> None:
     lines = (DATA / "python_natnet/derived/traffic_udp_datagrams.jsonl").read_text().splitlines()
     datagrams = [json.loads(line) for line in lines if line.strip()]
@@ -374,7 +370,7 @@ def test_stationary_capture_speed_distribution() -> None:
     print(f"stationary planar speed, mm/s: line fit N={DEFAULT_WINDOW}  {stats(smoothed)}")
     print(f"yaw rate, mrad/s: finite difference {stats(raw_omega)}; line fit {stats(omega)}")
     print(f"contact point 0.3 m out, mm/s: line fit {stats(contact)}")
-    # NATNET.md: ~1.2 mm/s median in 3-D; the floor-plane share is a little less
+    # docs/natnet.md: ~1.2 mm/s median in 3-D; the floor-plane share is a little less
     assert 0.5e-3 < np.median(raw) < 1.5e-3
     assert np.median(smoothed) < np.median(raw) / 6
     assert np.percentile(smoothed, 95) < 0.5e-3

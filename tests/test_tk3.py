@@ -11,14 +11,12 @@ import pytest
 
 from hardware.rospo import tk3
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-VECTORS = DATA / "tk3" / "vectors.json"
+DATA = Path(__file__).parent / "data"
+VECTORS = DATA / "tk3" / "vectors.json"  # tests/data/README.md: where they come from
 
 
 @pytest.fixture(scope="module")
 def vectors() -> dict:
-    if not VECTORS.exists():
-        pytest.skip(f"reference vectors not found at {VECTORS} (clone next to shared/)")
     return json.loads(VECTORS.read_text())
 
 
