@@ -1,5 +1,5 @@
 """Build hook: compile the hot paths with mypyc (metadata stays in pyproject.toml; this only adds
-extension modules): the estimator and replay's in-process network, and an agent process's
+extension modules): the estimator and the agent runtime with its delivery queues, and an agent process's
 receive, step and publish path (inbox, codec, wire format, latency histogram, the process loop).
 
 The same type-annotated Python, compiled to C: faster replay and less CPU per live agent (the
@@ -19,9 +19,9 @@ from glob import glob
 
 from setuptools import setup
 
-HOT = [*sorted(glob("agents/estimator/*.py")), "transport/network.py",
-       "agents/apps/agent_process.py", "agents/formats/wire.py", "agents/runtime/latency.py",
-       "transport/inbox.py", "transport/bridge.py", "transport/codec.py"]
+HOT = [*sorted(glob("agents/estimator/*.py")), "agents/runtime/agent_runtime.py",
+       "agents/runtime/latency.py", "transport/delivery.py", "agents/apps/agent_process.py",
+       "agents/formats/wire.py", "transport/inbox.py", "transport/bridge.py", "transport/codec.py"]
 # Not transport/faults.py: compiled frozen dataclasses cannot be pickled (mypyc/mypyc#1213), and
 # a sweep started with the spawn method (macOS) pickles fault plans.
 

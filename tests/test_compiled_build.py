@@ -33,11 +33,11 @@ def python(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedP
 
 def run(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
     """`agents ...` from the compiled install, or (`source`) from the checkout's .py files."""
-    return python(["-m", "agents.apps.cli", *args], cwd, source=source)
+    return python(["-m", "agents", *args], cwd, source=source)
 
 
 def which_build(cwd: Path, *, source: bool) -> str:
-    return python(["-c", "import agents.estimator.agent as m, transport.network as n; "
+    return python(["-c", "import agents.estimator.agent as m, transport.delivery as n; "
                    "print(m.__file__, n.__file__)"], cwd, source=source).stdout
 
 

@@ -24,6 +24,7 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib
 
+from transport.delivery import DeliveryQueue
 from transport.fault_spec import (
     FaultSpecError,
     fault_change_from_cli,
@@ -43,7 +44,6 @@ from transport.faults import (
     LinkModel,
     Partition,
 )
-from transport.network import InProcessNetwork
 
 AGENTS = {1, 2, 3, 4}
 LINE4 = [(1, 2), (2, 3), (3, 4)]
@@ -302,14 +302,14 @@ def test_links_independent_and_order_of_creation_irrelevant() -> None:
         agree = sum(1 for x, y in zip(fwd, seq, strict=True) if x == y)
         assert within_binomial(agree, n, 0.5)
 
-    def traffic(edges) -> dict:
-        net = InProcessNetwork(edges, plan)
+    def traffic(sources: list[int]) -> dict:
+        queue = DeliveryQueue(2, sources, plan)
         for k in range(500):
-            for a in (1, 2, 3, 4):
-                net.send(a, k * TS, k)
-        return {key: s.to_dict() for key, s in net.stats().items()}
+            for src in sources:
+                queue.arrive(src, k * TS, k, k)
+        return {key: s.to_dict() for key, s in queue.stats().items()}
 
-    assert traffic(LINE4) == traffic([(3, 4), (2, 3), (1, 2)])
+    assert traffic([1, 3]) == traffic([3, 1])
 
 
 def test_common_random_numbers_more_drop_only_adds_losses() -> None:
@@ -554,73 +554,62 @@ def test_live_change_form_travels_and_applies() -> None:
         FaultPlan().with_update(parse_fault_change({"speed": 1}), at=0.0)
 
 
-# --- the in-process network ------------------------------------------------------------------
+# --- a receiver's delivery queue -------------------------------------------------------------
 
 
-def test_ideal_network_delivers_at_send_time_to_neighbours_only() -> None:
-    net = InProcessNetwork(LINE4, FaultPlan(seed=1))
-    net.send(2, 1.0, "from 2")
-    assert net.deliver(1, 0.999) == []
-    assert net.deliver(1, 1.0) == [(2, "from 2")]
-    assert net.deliver(3, 5.0) == [(2, "from 2")]
-    assert net.deliver(4, 5.0) == []
-    assert net.deliver(2, 5.0) == []
-    assert net.deliver(1, 5.0) == []  # popped once
-    stats = net.stats()
-    assert list(stats) == ["1->2", "2->1", "2->3", "3->2", "3->4", "4->3"]
-    assert stats["2->1"].sent == stats["2->3"].sent == 1 and stats["1->2"].sent == 0
-    assert net.plan.is_ideal
+def test_ideal_links_deliver_at_send_time_once() -> None:
+    queue = DeliveryQueue(1, [2], FaultPlan(seed=1))
+    assert queue.arrive(2, 1.0, 500, "from 2") == 1
+    assert queue.due(0.999, 501) == []
+    assert queue.due(1.0, 501) == [(2, "from 2")]
+    assert queue.due(5.0, 600) == []  # popped once
+    assert list(queue.stats()) == ["2->1"] and queue.stats()["2->1"].sent == 1
+    with pytest.raises(KeyError):
+        queue.arrive(3, 1.0, 500, "not a neighbour")
 
 
-def test_replay_loop_sees_tick_k_at_tick_k_plus_1() -> None:
-    net = InProcessNetwork(LINE4, FaultPlan(seed=1))
-    seen: dict[int, list[tuple[int, int]]] = {a: [] for a in AGENTS}
-    for k in range(50):
-        t = k * TS
-        for a in sorted(AGENTS):
-            for src, (sk, sa) in net.deliver(a, t):
-                assert sa == src and sk == k - 1
-                seen[a].append((src, sk))
-        for a in sorted(AGENTS):
-            net.send(a, t, (k, a))
-    assert [src for src, _ in seen[2][:2]] == [1, 3]  # ties in time: send order
-    assert len(seen[2]) == 2 * 49 and len(seen[1]) == 49
+def test_a_message_of_the_receivers_own_tick_waits_for_its_next_step() -> None:
+    queue = DeliveryQueue(2, [1, 3], FaultPlan(seed=1))
+    queue.arrive(3, 0.010, 5, "3 at tick 5")  # 3 stepped tick 5 before 2 did
+    queue.arrive(1, 0.008, 4, "1 at tick 4")
+    assert queue.due(0.010, 5) == [(1, "1 at tick 4")]
+    assert queue.due(0.012, 6) == [(3, "3 at tick 5")]
+    assert len(queue) == 0
 
 
-def test_network_orders_by_delivery_time_then_send_order() -> None:
+def test_due_orders_by_delivery_time_then_sender_never_by_arrival() -> None:
     plan = FaultPlan(default=LinkFaults(delay=0.01, jitter=0.009, reorder=True), seed=2)
-    net = InProcessNetwork(LINE4, plan)
-    expected = []
+    queue = DeliveryQueue(2, [1, 3], plan)
     for k in range(400):
-        net.send(1, k * TS, k)
+        queue.arrive(1, k * TS, k, k)
     link = LinkModel(plan, 1, 2)
     expected = sorted((t, k) for k in range(400) for t in link.transmit(k * TS))
     got = []
     for step in range(1, 100):
-        got += [msg for _, msg in net.deliver(2, step * 0.01)]
+        got += [msg for _, msg in queue.due(step * 0.01, 10**6)]
     assert got == [k for _, k in expected]
     assert got != sorted(got)  # jitter did reorder
-    assert net.in_flight() == 0
+    assert len(queue) == 0
 
-    # same delivery time from two links: send order decides
-    tie = InProcessNetwork(LINE4, FaultPlan(default=LinkFaults(delay=0.005), seed=1))
-    tie.send(3, 0.0, "first")
-    tie.send(1, 0.0, "second")
-    assert tie.deliver(2, 0.004) == []
-    assert tie.deliver(2, 0.005) == [(3, "first"), (1, "second")]
+    # the same delivery time from two links: the sender's id decides, whatever came in first
+    for first, second in ((3, 1), (1, 3)):
+        tie = DeliveryQueue(2, [1, 3], FaultPlan(default=LinkFaults(delay=0.005), seed=1))
+        tie.arrive(first, 0.0, 0, first)
+        tie.arrive(second, 0.0, 0, second)
+        assert tie.due(0.004, 1) == []
+        assert tie.due(0.005, 1) == [(1, 1), (3, 3)]
 
 
-def test_network_delays_duplicates_drops_and_updates() -> None:
-    net = InProcessNetwork([(1, 2)], FaultPlan(default=LinkFaults(duplicate=1.0), seed=1))
-    net.send(1, 0.0, "m")
-    assert net.deliver(2, 0.0) == [(1, "m"), (1, "m")]
-    net.update({"drop": 1.0, "duplicate": 0.0}, at=1.0)
-    net.send(1, 1.0, "lost")
-    assert net.deliver(2, 10.0) == []
-    net.mark_stale(1, 2, 3)
-    s = net.stats()["1->2"]
-    assert (s.sent, s.delivered, s.dropped, s.duplicated, s.stale) == (2, 2, 1, 1, 3)
-    assert net.plan.changes[0][0] == 1.0
+def test_queue_duplicates_drops_and_updates() -> None:
+    queue = DeliveryQueue(2, [1], FaultPlan(default=LinkFaults(duplicate=1.0), seed=1))
+    assert queue.arrive(1, 0.0, 0, "m") == 2
+    assert queue.due(0.0, 1) == [(1, "m"), (1, "m")]
+    queue.update(parse_fault_change({"drop": 1.0, "duplicate": 0.0}), at=1.0)
+    assert queue.arrive(1, 1.0, 500, "lost") == 0
+    assert queue.due(10.0, 10**6) == []
+    s = queue.stats()["1->2"]
+    assert (s.sent, s.delivered, s.dropped, s.duplicated) == (2, 2, 1, 1)
+    assert queue.plan.changes[0][0] == 1.0
 
 
 def test_fast_path_after_faulty_period_keeps_order() -> None:

@@ -8,49 +8,39 @@ neighbour's messages pass through the fault model of link j→i at arrival (DESI
 apply at the receiver), judged on rig time so that scheduled partitions happen at the same tick
 as offline.
 
-Tick discipline. Measurement k is stepped with the neighbour shares of ticks ≤ k-1 whose delivery
-time on the fault model (rig time: t_send + the link's drawn delay) is ≤ t_k — exactly what the
-offline replay's in-process network delivers. Before stepping, the agent waits (at most
-`wait_s`) until every active neighbour's share of tick k-1 has physically arrived, so the host's
-own scheduling jitter does not masquerade as network delay: with faults off a live run and the
-replay of its recorded measurements agree, and with faults on they see the same deliveries.
+Tick discipline, fault links, edges and counters are the runtime's
+(`agents.runtime.agent_runtime`, the same object offline replay drives): this module only turns
+Zenoh samples into its events, on the monotonic clock, and publishes what it returns.
 
 One thread. Zenoh's callbacks queue every sample (`transport.inbox.ThreadInbox`) and the
 process's main thread takes them out, steps, and publishes — no event loop: at 1 500 samples a
 second an asyncio hand-off (self-pipe write, epoll wake-up, pipe read per sample) cost more CPU
 than the estimator itself. Shares are not handed over at all: the agent drains them from Zenoh's
 ring channels when it wakes, so a tick costs one wake-up (the measurement's), not three.
-
-Edges. A neighbour whose liveliness token disappears (crash) or whose shares stop arriving for
-`silence_s` while measurements keep coming (a frozen process) loses its edge at once; the
-estimator recomputes its Metropolis weights from the degrees it knows. The edge returns with the
-neighbour's token or its next share.
 """
 
 from __future__ import annotations
 
 import contextlib
-import heapq
 import logging
 import os
 import signal
 import time
-from collections import Counter, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from agents.estimator import AgentEstimator, EstimatorConfig, preset
-from agents.estimator.messages import Share
+from agents.estimator import EstimatorConfig, preset
+from agents.estimator.messages import Measurement
 from agents.formats.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
-from agents.runtime.latency import LatencyHistogram
+from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
 from hardware.processes import supervisor_gone
 from topologies import Topology
 from transport import keys
 from transport.bridge import Publisher, Received, declare_alive
 from transport.codec import MessageError, RejectCounter, decode_or_count
 from transport.fault_spec import FaultSpecError, parse_fault_change
-from transport.faults import FaultPlan, LinkModel
+from transport.faults import FaultPlan
 from transport.inbox import ThreadInbox
 from transport.session import open_session, peer_config
 
@@ -75,7 +65,7 @@ class AgentOptions:
 
 
 class AgentNode:
-    """One agent's inputs, estimator and outputs; everything runs on the consumer thread."""
+    """One agent's Zenoh inputs and outputs around its runtime; all on the consumer thread."""
 
     WATCHDOG_S = 0.01
 
@@ -86,33 +76,18 @@ class AgentNode:
         topo = opts.topology
         self.neighbours = topo.neighbours(self.i)
         cfg = opts.config or preset(opts.estimator).with_rate(opts.rate_hz)
-        self.ts = cfg.ts
-        self.estimator = AgentEstimator(self.i, self.neighbours, topo.n, cfg)
+        self.runtime = AgentRuntime(self.i, self.neighbours, topo.n, cfg, opts.plan,
+                                    RuntimeOptions(silence_s=opts.silence_s, wait_s=opts.wait_s))
+        self.estimator = self.runtime.estimator
         ns = opts.namespace
         # Our own messages, 1 000 a second: receivers validate them, the encoder need not.
         self.share_pub = Publisher(session, keys.share_key(ns, self.i), "share", validate=False)
         self.estimate_pub = Publisher(session, keys.estimate_key(ns, self.i), "estimate",
                                       validate=False)
         self.inbox = ThreadInbox()
-        self.rejects = RejectCounter(f"agent {self.i}")
+        self.rejects = self.runtime.rejects
         self.neighbour_rejects = {j: RejectCounter(f"agent {self.i} from {j}")
                                   for j in self.neighbours}
-        self.links = {j: LinkModel(opts.plan, j, self.i) for j in self.neighbours}
-        self.in_flight: list[tuple[float, int, Share]] = []  # (delivery rig time, seq, share)
-        self._seq = 0
-        self.arrived_k: dict[int, int] = {}  # newest tick physically received per neighbour
-        self.meas_queue: deque[tuple[float, dict[str, Any]]] = deque()
-        self.waits_expired = 0
-        self.received: Counter[int] = Counter()  # raw arrivals per neighbour
-        self.last_arrival: dict[int, float] = {}
-        self.down: dict[int, str] = {}  # neighbour -> why its edge is dropped
-        self.alive: set[int] = set()
-        self.latency = LatencyHistogram()
-        self.ticks = 0
-        self.late_ticks = 0
-        self.missed_ticks = 0
-        self.last_k: int | None = None
-        self.last_meas_at = 0.0
         self.last_health = 0.0
         self.stopped = False
         self.stop_reason = ""
@@ -138,25 +113,26 @@ class AgentNode:
 
     def run(self) -> None:
         """The consumer loop: samples as they come, timers in between."""
+        runtime = self.runtime
         next_watch = time.monotonic() + self.WATCHDOG_S
         next_parent = time.monotonic() + 0.5
         while not self.stopped:
             now = time.monotonic()
             deadline = next_watch
-            if self.meas_queue:
-                deadline = min(deadline, self.meas_queue[0][0] + self.opts.wait_s)
+            held = runtime.deadline()
+            if held is not None:
+                deadline = min(deadline, held)
             # A held measurement waits for shares: then they must wake us.
             for tag, item in self.inbox.take(max(deadline - now, 0.0),
-                                             quiet_wakes=bool(self.meas_queue)):
+                                             quiet_wakes=held is not None):
                 if self.stopped:
                     break
                 self._dispatch(tag, item)
             now = time.monotonic()
-            if self.meas_queue:
-                self._try_step()
+            self._step_ready(now)
             if now >= next_watch:
                 next_watch = now + self.WATCHDOG_S
-                self._silence_watchdog(now)
+                runtime.check_silence(now)
             if now >= next_parent:
                 next_parent = now + 0.5
                 if supervisor_gone():
@@ -179,16 +155,9 @@ class AgentNode:
         msg = decode_or_count("meas", r.payload, self.rejects, r.key)
         if msg is None:
             return
-        k = msg["k"]
-        last = self.meas_queue[-1][1]["k"] if self.meas_queue else self.last_k
-        if last is not None and k <= last:
-            self.rejects.add("old measurement", f"k={k} after {last}")
-            return
-        if last is not None and k > last + 1:
-            self.missed_ticks += k - last - 1
-        self.last_meas_at = now = time.monotonic()
-        self.meas_queue.append((now, msg))
-        self._try_step()
+        now = time.monotonic()
+        self.runtime.measurement(measurement_from_wire(msg), now, msg.get("wall"))
+        self._step_ready(now)
 
     def _on_share(self, j: int, r: Received) -> None:
         msg = decode_or_count("share", r.payload, self.neighbour_rejects[j], r.key)
@@ -199,35 +168,10 @@ class AgentNode:
         except (ValueError, TypeError, KeyError) as exc:
             self.neighbour_rejects[j].add("bad share", str(exc))
             return
-        self.received[j] += 1
-        self.last_arrival[j] = time.monotonic()
-        if share.k > self.arrived_k.get(j, -1):
-            self.arrived_k[j] = share.k
-        if self.down.get(j) == "silent":
-            self._restore(j, "its shares arrive again")
-        # Judged by link j→i on rig time: delivered for the first step whose t_k ≥ t_send + delay.
-        for when in self.links[j].transmit(share.t):
-            heapq.heappush(self.in_flight, (when, self._seq, share))
-            self._seq += 1
-        if self.meas_queue:
-            self._try_step()
-
-    def _try_step(self) -> None:
-        """Step queued measurements once their neighbours' previous shares are in (or the wait
-        has expired, or a newer measurement is already queued)."""
-        while self.meas_queue:
-            arrived_at, msg = self.meas_queue[0]
-            k = msg["k"]
-            waiting = len(self.meas_queue) == 1 and any(
-                self.arrived_k.get(j, -1) < k - 1 for j in self.neighbours
-                if j not in self.down and (j in self.arrived_k or j in self.alive))
-            if waiting and time.monotonic() < arrived_at + self.opts.wait_s:
-                return
-            if waiting:
-                self.waits_expired += 1
-            self.meas_queue.popleft()
-            self.last_k = k
-            self._step(msg)
+        now = time.monotonic()
+        self.runtime.share(share, now)
+        if self.runtime.held:
+            self._step_ready(now)
 
     def _on_faults(self, r: Received) -> None:
         msg = decode_or_count("faults", r.payload, self.rejects, r.key)
@@ -239,11 +183,7 @@ class AgentNode:
         except FaultSpecError as exc:
             self.rejects.add("bad fault change", str(exc))
             return
-        at = self.estimator.t or 0.0
-        self.opts.plan = self.opts.plan.with_update(change, at=at)
-        for link in self.links.values():
-            link.set_plan(self.opts.plan)
-        log.info("agent %d: faults changed at t=%.3f: %s", self.i, at, change.describe())
+        self.runtime.faults_changed(change)
 
     def _on_stop(self, r: Received) -> None:
         msg = decode_or_count("stop", r.payload, self.rejects, r.key)
@@ -259,70 +199,34 @@ class AgentNode:
             _kind, j = keys.parse_key(self.opts.namespace, key)
         except keys.KeyExprError:
             return
-        if j is None or j not in self.neighbours:
-            return
-        if alive:
-            self.alive.add(j)
-            if self.down.get(j) == "gone":
-                self._restore(j, "its liveliness token is back")
-        else:
-            self.alive.discard(j)
-            self._drop(j, "gone", "its liveliness token disappeared")
-
-    def _silence_watchdog(self, now: float) -> None:
-        if now - self.last_meas_at > self.opts.silence_s:
-            return  # the rig is not ticking: silence says nothing about the neighbours
-        for j in self.neighbours:
-            seen = self.last_arrival.get(j)
-            if j not in self.down and seen is not None and now - seen > self.opts.silence_s:
-                self._drop(j, "silent", f"no share for {1e3 * (now - seen):.0f} ms")
-
-    def _drop(self, j: int, why: str, detail: str) -> None:
-        if j in self.down:
-            return
-        self.down[j] = why
-        self.estimator.drop_neighbour(j)
-        log.warning("agent %d: edge to %d dropped: %s", self.i, j, detail)
-
-    def _restore(self, j: int, detail: str) -> None:
-        if self.down.pop(j, None) is not None:
-            self.estimator.add_neighbour(j)
-            log.warning("agent %d: edge to %d restored: %s", self.i, j, detail)
+        if j is not None:
+            self.runtime.neighbour_alive(j, alive)
 
     # -- the tick --------------------------------------------------------------------------------
-    def _step(self, msg: dict[str, Any]) -> None:
-        meas = measurement_from_wire(msg)
-        k, t = meas.k, meas.t
-        inbox: list[Share] = []
-        later: list[tuple[float, int, Share]] = []
-        heap = self.in_flight
-        while heap and heap[0][0] <= t:
-            entry = heapq.heappop(heap)
-            if entry[2].k < k:
-                inbox.append(entry[2])
-            else:
-                later.append(entry)
-        for entry in later:  # a neighbour already at tick k: its share is for our next step
-            heapq.heappush(heap, entry)
-        share, est = self.estimator.step(meas, inbox)
+    def _step_ready(self, now: float) -> None:
+        runtime = self.runtime
+        held = runtime.next_step(now)
+        while held is not None:
+            self._step(held.meas, held.extra)
+            held = runtime.next_step(time.monotonic())
+
+    def _step(self, meas: Measurement, wall: float | None) -> None:
+        share, est = self.runtime.step(meas)
         self._publish(self.share_pub, share_to_wire(share))
         # Latency: from the rig's publication of the measurement to ours of the share, every
         # tick (the estimate goes out with it, or on every `estimate_every`-th tick).
-        wall = msg.get("wall")
         lat = None
         if wall is not None:
             lat = time.time() - wall
-            self.latency.add(lat)
-            self.late_ticks += lat > self.ts
-        self.ticks += 1
+            self.runtime.latency_observed(lat)
         now = time.monotonic()
         health = now - self.last_health >= self.opts.health_period_s
-        if not health and k % self.opts.estimate_every:
+        if not health and meas.k % self.opts.estimate_every:
             return
         out = estimate_to_wire(est)
         if lat is not None:
             out["lat_ms"] = lat * 1e3
-            out["late"] = lat > self.ts
+            out["late"] = lat > self.runtime.ts
         if health:
             self.last_health = now
             out["health"] = self.health()
@@ -337,21 +241,9 @@ class AgentNode:
 
     def health(self) -> dict[str, Any]:
         """Counters for the supervisor's table and the run summary."""
-        stale = {j: self.estimator.counters[j]["stale"] for j in self.neighbours}
-        links = {}
-        for j, link in self.links.items():
-            links[f"{j}->{self.i}"] = replace(link.stats(), stale=stale[j]).to_dict()
-        return {
-            "ticks": self.ticks, "late_ticks": self.late_ticks, "missed_ticks": self.missed_ticks,
-            "waits_expired": self.waits_expired,
-            "latency_ms": self.latency.to_dict(), "cpu_s": time.process_time(),
-            "rejected": self.rejects.total + sum(r.total for r in self.neighbour_rejects.values()),
-            "neighbours": {str(j): {"up": j not in self.down, "received": self.received[j],
-                                    "stale": stale[j],
-                                    "rejected": self.neighbour_rejects[j].total}
-                           for j in self.neighbours},
-            "links": links,
-        }
+        out = self.runtime.health({j: r.total for j, r in self.neighbour_rejects.items()})
+        out["cpu_s"] = time.process_time()
+        return out
 
 
 def run_agent(opts: AgentOptions) -> int:

@@ -1,9 +1,10 @@
-"""Offline replay: one estimator per agent on a virtual clock, neighbours' messages through the
-in-process network (`transport.network`), the same fault models as a live run.
+"""Offline replay: one agent runtime (`agents.runtime.agent_runtime`, the live agents' own) per
+agent, driven on rig time from recorded or simulated measurements.
 
-Each tick k: every agent collects what the network has delivered by t_k, steps its estimator
-with its own measurement, then its share is sent at t_k — so on an ideal network a message is seen
-exactly one tick after it was produced, as DESIGN.md specifies.
+Each tick k: every agent's measurement arrives at t_k and is stepped with what its incoming fault
+links have delivered by t_k; then every share arrives at its neighbours, at t_k — so on an ideal
+network a message is seen exactly one tick after it was produced, as DESIGN.md specifies, and a
+live run whose shares all came in time sees exactly the same.
 """
 
 from __future__ import annotations
@@ -15,12 +16,12 @@ from dataclasses import dataclass, field
 
 from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Share
+from agents.runtime.agent_runtime import AgentRuntime
 from agents.runtime.scoring import ErrorWindow, estimate_errors
 from agents.runtime.tick import Tick
 from hardware.sim.load import Truth
 from topologies import Topology
 from transport.faults import FaultPlan, LinkStats
-from transport.network import InProcessNetwork
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +50,8 @@ def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
            on_estimate: Callable[[Estimate], None] | None = None,
            on_tick: Callable[[int], None] | None = None) -> ReplayResult:
     """Run the estimators over `ticks`; score against `truths` (one per tick) if given."""
-    estimators = {i: AgentEstimator(i, topo.neighbours(i), topo.n, config) for i in topo.agents}
-    net = InProcessNetwork(topo.edges, plan or FaultPlan(), agents=topo.agents)
+    plan = plan or FaultPlan()
+    runtimes = {i: AgentRuntime(i, topo.neighbours(i), topo.n, config, plan) for i in topo.agents}
     windows = None
     if truths is not None:
         if not truths:
@@ -60,10 +61,10 @@ def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
     index = {a: pos for pos, a in enumerate(topo.agents)}
     final: dict[int, Estimate] = {}
     count = 0
-    agents = [(i, estimators[i]) for i in topo.agents]
+    agents = [(i, runtimes[i]) for i in topo.agents]
+    fan_out = {i: [runtimes[j] for j in topo.neighbours(i)] for i in topo.agents}
     for tick in ticks:
         t = tick.t
-        inboxes = [[msg for _, msg in net.deliver(i, t)] for i, _ in agents]
         shares: list[Share] = []
         truth = None
         if truths is not None:
@@ -74,8 +75,12 @@ def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
                 raise ReplayError(f"truth time {truth.t} does not match measurement time {t} "
                                   f"at tick {tick.k}")
         by_agent = tick.by_agent
-        for (i, estimator), inbox in zip(agents, inboxes):
-            share, est = estimator.step(by_agent[i], inbox)  # type: ignore[arg-type]
+        for i, runtime in agents:
+            runtime.measurement(by_agent[i], t)
+            held = runtime.next_step(t)  # on rig time every previous share is in: never waits
+            if held is None:
+                raise ReplayError(f"tick {tick.k} of agent {i} does not follow the previous one")
+            share, est = runtime.step(held.meas)
             shares.append(share)
             final[i] = est
             if windows is not None and truth is not None:
@@ -83,14 +88,15 @@ def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
             if on_estimate is not None:
                 on_estimate(est)
         for share in shares:
-            net.send(share.sender, t, share)
+            for receiver in fan_out[share.sender]:
+                receiver.share(share, t)
         count += 1
         if on_tick is not None:
             on_tick(count)
     if count == 0:
         raise ReplayError("no ticks to replay")
-    for i, est in estimators.items():  # staleness is judged by the receiver, as live
-        for j, counter in est.counters.items():
-            if counter["stale"]:
-                net.mark_stale(j, i, counter["stale"])
-    return ReplayResult(count, final, windows, net.stats(), estimators)
+    links = {key: stats for runtime in runtimes.values()
+             for key, stats in runtime.link_stats().items()}
+    ordered = dict(sorted(links.items(), key=lambda kv: tuple(map(int, kv[0].split("->")))))
+    estimators = {i: runtime.estimator for i, runtime in runtimes.items()}
+    return ReplayResult(count, final, windows, ordered, estimators)

@@ -1,0 +1,213 @@
+"""One agent's runtime: its tick discipline around the estimator, sans-I/O (DESIGN.md, "Processes
+and time").
+
+Everything an agent does between the network and its estimator, driven by events on a clock the
+driver hands in: measurements and neighbours' shares as they physically arrive, liveliness
+changes, fault changes, the silence watchdog. No sockets, no clocks, no decoding: the live agent
+process (`agents.apps.agent_process`) feeds it from Zenoh on the monotonic clock, offline replay
+(`agents.runtime.replay`) from a file on rig time. Same events in, same estimates out — the unit
+test `tests/test_runtime.py` checks it byte for byte under several fault settings.
+
+Tick discipline. Measurement k is stepped with the neighbours' shares of ticks < k that the fault
+model of their link (`transport.delivery`) delivers by t_k (rig time: t_send + the drawn delay).
+Before stepping, the runtime holds the measurement until every active neighbour's share of tick
+k-1 has physically arrived, at most `wait_s` on the driver's clock, so that the host's own
+scheduling does not masquerade as network delay. When the wait runs out (an overloaded host, a
+neighbour gone quiet) the step goes ahead with what is there, and is counted; the estimator is
+delay-tolerant, so such a step costs accuracy only through what it did not see yet.
+
+Edges. A neighbour whose liveliness token disappears, or whose shares stop arriving for
+`silence_s` while measurements keep coming, loses its edge at once; it returns with its token or
+its next share.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from agents.estimator import AgentEstimator, EstimatorConfig
+from agents.estimator.messages import Estimate, Measurement, Share
+from agents.runtime.latency import LatencyHistogram
+from transport.codec import RejectCounter
+from transport.delivery import DeliveryQueue
+from transport.faults import FaultChange, FaultPlan, LinkStats
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RuntimeOptions:
+    """The tick discipline's knobs (seconds on the driver's clock)."""
+
+    silence_s: float = 0.08
+    """A neighbour silent this long, while measurements keep coming, loses its edge."""
+    wait_s: float = 0.001
+    """How long a measurement waits for the neighbours' previous shares."""
+
+
+@dataclass
+class Held:
+    meas: Measurement
+    arrived_at: float
+    extra: Any = field(default=None)
+
+
+class AgentRuntime:
+    """Agent ``agent``'s estimator, its incoming links and its tick discipline."""
+
+    def __init__(self, agent: int, neighbours: Sequence[int], n: int, config: EstimatorConfig,
+                 plan: FaultPlan | None = None, options: RuntimeOptions | None = None) -> None:
+        self.i = agent
+        self.neighbours = tuple(neighbours)
+        self.options = options or RuntimeOptions()
+        self.estimator = AgentEstimator(agent, self.neighbours, n, config)
+        self.ts = config.ts
+        self.deliveries = DeliveryQueue(agent, self.neighbours, plan or FaultPlan())
+        self.held: deque[Held] = deque()
+        self.last_k: int | None = None
+        self.arrived_k: dict[int, int] = {}  # newest tick physically received per neighbour
+        self.received: Counter[int] = Counter()
+        self.last_arrival: dict[int, float] = {}
+        self.last_meas_at: float | None = None
+        self.down: dict[int, str] = {}  # neighbour -> why its edge is dropped
+        self.alive: set[int] = set()
+        self.rejects = RejectCounter(f"agent {agent}")
+        self.latency = LatencyHistogram()
+        self.ticks = 0
+        self.late_ticks = 0
+        self.missed_ticks = 0
+        self.waits_expired = 0
+
+    # -- events ---------------------------------------------------------------------------------
+    def measurement(self, meas: Measurement, now: float, extra: Any = None) -> None:
+        """Measurement ``meas`` arrived at ``now``; ``extra`` comes back with it from
+        :meth:`next_step` (the live driver keeps the rig's publication time there)."""
+        last = self.held[-1].meas.k if self.held else self.last_k
+        if last is not None and meas.k <= last:
+            self.rejects.add("old measurement", f"k={meas.k} after {last}")
+            return
+        if last is not None and meas.k > last + 1:
+            self.missed_ticks += meas.k - last - 1
+        self.last_meas_at = now
+        self.held.append(Held(meas, now, extra))
+
+    def share(self, share: Share, now: float) -> int:
+        """A neighbour's share physically arrived at ``now``; returns how many copies its fault
+        link will deliver."""
+        j = share.sender
+        if j not in self.neighbours:
+            self.rejects.add("share from a non-neighbour", f"agent {j}")
+            return 0
+        self.received[j] += 1
+        self.last_arrival[j] = now
+        if share.k > self.arrived_k.get(j, -1):
+            self.arrived_k[j] = share.k
+        if self.down.get(j) == "silent":
+            self._restore(j, "its shares arrive again")
+        return self.deliveries.arrive(j, share.t, share.k, share)
+
+    def neighbour_alive(self, j: int, alive: bool) -> None:
+        """Neighbour ``j``'s liveliness token appeared or disappeared."""
+        if j not in self.neighbours:
+            return
+        if alive:
+            self.alive.add(j)
+            if self.down.get(j) == "gone":
+                self._restore(j, "its liveliness token is back")
+        else:
+            self.alive.discard(j)
+            self._drop(j, "gone", "its liveliness token disappeared")
+
+    def faults_changed(self, change: FaultChange) -> float:
+        """Apply a fault change from the current rig time on; returns that time (s)."""
+        at = self.estimator.t or 0.0
+        self.deliveries.update(change, at)
+        log.info("agent %d: faults changed at t=%.3f: %s", self.i, at, change.describe())
+        return at
+
+    def check_silence(self, now: float) -> None:
+        """Drop the edges of neighbours silent for `silence_s` while the rig ticks."""
+        silence = self.options.silence_s
+        if self.last_meas_at is None or now - self.last_meas_at > silence:
+            return  # the rig is not ticking: silence says nothing about the neighbours
+        for j in self.neighbours:
+            seen = self.last_arrival.get(j)
+            if j not in self.down and seen is not None and now - seen > silence:
+                self._drop(j, "silent", f"no share for {1e3 * (now - seen):.0f} ms")
+
+    # -- the tick -------------------------------------------------------------------------------
+    def waiting(self) -> bool:
+        """Whether the next held measurement still waits for a neighbour's previous share."""
+        if not self.held:
+            return False
+        k = self.held[0].meas.k
+        arrived, down, alive = self.arrived_k, self.down, self.alive
+        return any(arrived.get(j, -1) < k - 1 for j in self.neighbours
+                   if j not in down and (j in arrived or j in alive))
+
+    def deadline(self) -> float | None:
+        """When the next held measurement stops waiting (driver's clock), if one is held."""
+        return self.held[0].arrived_at + self.options.wait_s if self.held else None
+
+    def next_step(self, now: float) -> Held | None:
+        """The measurement to step now, if any: its neighbours' shares are in, its wait is over,
+        or a newer measurement is already held."""
+        if not self.held:
+            return None
+        if len(self.held) == 1 and self.waiting():
+            if now < self.held[0].arrived_at + self.options.wait_s:
+                return None
+            self.waits_expired += 1
+        held = self.held.popleft()
+        self.last_k = held.meas.k
+        return held
+
+    def step(self, meas: Measurement) -> tuple[Share, Estimate]:
+        """Step the estimator with ``meas`` and what the links have delivered by its time."""
+        inbox = [msg for _, msg in self.deliveries.due(meas.t, meas.k)]
+        self.ticks += 1
+        return self.estimator.step(meas, inbox)  # type: ignore[arg-type]
+
+    def latency_observed(self, seconds: float) -> None:
+        """The driver measured rig publication → our share's publication for the last step."""
+        self.latency.add(seconds)
+        self.late_ticks += seconds > self.ts
+
+    # -- edges ----------------------------------------------------------------------------------
+    def _drop(self, j: int, why: str, detail: str) -> None:
+        if j in self.down:
+            return
+        self.down[j] = why
+        self.estimator.drop_neighbour(j)
+        log.warning("agent %d: edge to %d dropped: %s", self.i, j, detail)
+
+    def _restore(self, j: int, detail: str) -> None:
+        if self.down.pop(j, None) is not None:
+            self.estimator.add_neighbour(j)
+            log.warning("agent %d: edge to %d restored: %s", self.i, j, detail)
+
+    # -- counters -------------------------------------------------------------------------------
+    def link_stats(self) -> dict[str, LinkStats]:
+        """Incoming links, with the shares the estimator found stale (the receiver judges)."""
+        counters = self.estimator.counters
+        return {key: replace(stats, stale=counters[int(key.split("->")[0])]["stale"])
+                for key, stats in self.deliveries.stats().items()}
+
+    def health(self, neighbour_rejects: dict[int, int] | None = None) -> dict[str, Any]:
+        """Counters for the supervisor's table and the run summary (DESIGN.md, "health")."""
+        rejected = neighbour_rejects or {}
+        stale = {j: self.estimator.counters[j]["stale"] for j in self.neighbours}
+        return {
+            "ticks": self.ticks, "late_ticks": self.late_ticks, "missed_ticks": self.missed_ticks,
+            "waits_expired": self.waits_expired,
+            "latency_ms": self.latency.to_dict(),
+            "rejected": self.rejects.total + sum(rejected.values()),
+            "neighbours": {str(j): {"up": j not in self.down, "received": self.received[j],
+                                    "stale": stale[j], "rejected": rejected.get(j, 0)}
+                           for j in self.neighbours},
+            "links": {key: stats.to_dict() for key, stats in self.link_stats().items()},
+        }
