@@ -41,9 +41,9 @@ from transport.faults import (
     FaultPlan,
     GilbertElliott,
     LinkFaults,
-    LinkModel,
     Partition,
 )
+from transport.link_model import LinkModel
 
 AGENTS = {1, 2, 3, 4}
 LINE4 = [(1, 2), (2, 3), (3, 4)]
@@ -266,7 +266,8 @@ def test_same_seed_same_sequence_different_seed_differs() -> None:
 
 _SUBPROCESS = """
 import hashlib, sys
-from transport.faults import FaultPlan, GilbertElliott, LinkFaults, LinkModel
+from transport.faults import FaultPlan, GilbertElliott, LinkFaults
+from transport.link_model import LinkModel
 f = LinkFaults(delay=0.01, jitter=0.002, distribution="normal", drop=0.1,
                burst=GilbertElliott(p=0.05, r=0.3), duplicate=0.05, reorder=True)
 m = LinkModel(FaultPlan(default=f, seed=1), 1, 2)

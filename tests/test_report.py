@@ -35,7 +35,8 @@ from agents.runtime.simulate import simulate_load
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport import codec, keys
-from transport.faults import FaultPlan, LinkFaults, LinkModel
+from transport.faults import FaultPlan, LinkFaults
+from transport.link_model import LinkModel
 
 NS = "rospo"
 SECONDS = 3.0

@@ -3,7 +3,7 @@ faults apply at the receiver).
 
 Sans-I/O and clock-free: the caller says when a message physically arrived (`arrive`, with the
 rig time it was sent at) and asks what is due by a rig time (`due`). Each message goes through the
-:class:`~transport.faults.LinkModel` of its link src→dst, which drops, delays or duplicates it;
+:class:`~transport.link_model.LinkModel` of its link src→dst, which drops, delays or duplicates it;
 the copies wait here until their delivery time. The live agent process and offline replay both
 use this, so both see the same deliveries for the same messages.
 
@@ -22,7 +22,8 @@ import logging
 from collections import deque
 from collections.abc import Iterable
 
-from transport.faults import FaultChange, FaultPlan, LinkModel, LinkStats
+from transport.faults import FaultChange, FaultPlan
+from transport.link_model import LinkModel, LinkStats
 
 log = logging.getLogger(__name__)
 

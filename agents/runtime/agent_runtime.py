@@ -34,7 +34,8 @@ from agents.estimator.messages import Estimate, Measurement, Share
 from agents.runtime.latency import LatencyHistogram
 from transport.codec import RejectCounter
 from transport.delivery import DeliveryQueue
-from transport.faults import FaultChange, FaultPlan, LinkStats
+from transport.faults import FaultChange, FaultPlan
+from transport.link_model import LinkStats
 
 log = logging.getLogger(__name__)
 

@@ -21,7 +21,8 @@ from agents.runtime.scoring import ErrorWindow, estimate_errors
 from agents.runtime.tick import Tick
 from hardware.sim.load import Truth
 from topologies import Topology
-from transport.faults import FaultPlan, LinkStats
+from transport.faults import FaultPlan
+from transport.link_model import LinkStats
 
 log = logging.getLogger(__name__)
 
