@@ -168,7 +168,7 @@ def replay(
     in-process network with the given faults (ideal: one tick late)."""
     from agents.formats.csvfiles import read_truth
     from agents.formats.csvpipe import BackgroundEstimateWriter, BackgroundTicks
-    from agents.formats.summary import agent_entry, write_summary
+    from agents.formats.summary import offline_summary, write_summary
     from agents.runtime.replay import ReplayError
     from agents.runtime.replay import replay as run_replay
     from agents.runtime.simulate import simulate_load
@@ -222,16 +222,10 @@ def replay(
                       f"({result.ticks * topo.n / elapsed:,.0f} agent-steps/s)"
                       + (f"; estimates in {out}" if out else ""))
     if summary is not None:
-        agents_out = {
-            str(i): agent_entry(e, result.windows[i].last if result.windows else None)
-            for i, e in result.final.items()}
-        write_summary(summary, {
-            "config": {"topology": topo.name, "graph": topo.to_dict(), "rate_hz": rate,
-                       "seed": seed, "faults": plan.to_dict(), "rig": "replay",
-                       "estimator": estimator, "consensus": cfg.consensus, "input": source},
-            "ticks": result.ticks, "agents": agents_out,
-            "links": {name: s.to_dict() for name, s in result.links.items()},
-            "stops": [{"t": result.duration_s, "process": "replay", "reason": "end of input"}]})
+        write_summary(summary, offline_summary(result, {
+            "topology": topo.name, "graph": topo.to_dict(), "rate_hz": rate, "seed": seed,
+            "faults": plan.to_dict(), "rig": "replay", "estimator": estimator,
+            "consensus": cfg.consensus, "input": source}, "replay"))
 
 
 def _count_ticks(path: Path, n_agents: int) -> int | None:

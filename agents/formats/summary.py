@@ -7,11 +7,12 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 from agents.estimator.messages import Estimate
+from agents.runtime.replay import ReplayResult
 
 SUMMARY_VERSION = 1
 
@@ -42,6 +43,20 @@ def agent_entry(e: Estimate, error: Mapping[str, float | None] | None, **health:
                   "rejected": 0})
     entry.update(health)
     return entry
+
+
+def offline_summary(result: ReplayResult, config: Mapping[str, Any], process: str,
+                    extra: Callable[[int], Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """The summary of an offline run (replay, a sweep cell): one entry per agent with its errors
+    at the last tick (and ``extra(agent)``), the links' statistics, and a stop at the end of
+    the input by ``process``."""
+    windows = result.windows or {}
+    agents = {str(i): agent_entry(e, windows[i].last if i in windows else None,
+                                  **(extra(i) if extra is not None else {}))
+              for i, e in result.final.items()}
+    return {"config": dict(config), "ticks": result.ticks, "agents": agents,
+            "links": {name: stats.to_dict() for name, stats in result.links.items()},
+            "stops": [{"t": result.duration_s, "process": process, "reason": "end of input"}]}
 
 
 def write_summary(path: Path, summary: Mapping[str, Any]) -> None:
