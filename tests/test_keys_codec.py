@@ -21,6 +21,7 @@ BUILDERS_WITH_ID = [
     (keys.share_key, "agent/{i}/share", "share"),
     (keys.estimate_key, "agent/{i}/estimate", "estimate"),
     (keys.command_key, "agent/{i}/command", "command"),
+    (keys.faults_ack_key, "agent/{i}/faults_ack", "faults_ack"),
     (keys.alive_agent_key, "alive/agent/{i}", "alive_agent"),
 ]
 BUILDERS_NO_ID = [

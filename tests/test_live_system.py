@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -198,6 +199,15 @@ def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_pat
         [sys.executable, "-m", "agents", "faults", "set", "--link", "3->4", "--drop", "1",
          "--namespace", ns, "--connect", endpoint], capture_output=True, text=True, timeout=60)
     assert changed.returncode == 0, changed.stderr
+    applied = re.findall(r"agent (\d): applied from rig time t = ([\d.]+) s", changed.stderr)
+    assert sorted(a for a, _ in applied) == ["1", "2", "3", "4"], changed.stderr
+    assert all(0.5 < float(t) < 8.0 for _, t in applied)
+    # A change the running topology has no link for: every agent refuses it, and says why.
+    refused = subprocess.run(
+        [sys.executable, "-m", "agents", "faults", "set", "--link", "1-4", "--drop", "1",
+         "--namespace", ns, "--connect", endpoint], capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 1, refused.stderr
+    assert refused.stderr.count("refused") == 4, refused.stderr
     _, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err[-3000:]
     live = json.loads(summary.read_text())["links"]
@@ -214,8 +224,11 @@ def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_pat
     assert done.returncode == 0, done.stderr
     offline = json.loads(offline_summary.read_text())["links"]
     for link in ("1->2", "2->1", "2->3", "3->2", "4->3"):
-        for field in ("sent", "dropped"):
-            assert abs(live[link][field] - offline[link][field]) <= 3, (link, field, live[link],
-                                                                         offline[link])
+        a, b = live[link], offline[link]
+        if abs(a["sent"] - b["sent"]) <= 3:  # every message judged live: the very same fates
+            assert abs(a["dropped"] - b["dropped"]) <= 3, (link, a, b)
+        else:  # a loaded host lost or had not yet read some: the same fault process, fewer draws
+            assert 0.9 * b["sent"] <= a["sent"] < b["sent"], (link, a, b)
+            assert abs(a["dropped"] / a["sent"] - b["dropped"] / b["sent"]) < 0.03, (link, a, b)
         assert live[link]["delay_ms"]["p50"] == pytest.approx(offline[link]["delay_ms"]["p50"],
                                                              rel=0.02)

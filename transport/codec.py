@@ -179,10 +179,18 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "faults": {
         **_CTL_HEADER,
         "spec": required("nested"),
+        "id": optional("str"),  # names the change: a repeat of it is answered, not re-applied
     },
     "stop": {
         **_CTL_HEADER,
         "reason": required("str"),
+    },
+    "faults_ack": {  # an agent's answer to a fault change: applied from rig time t, or refused
+        **_HEADER,
+        "ok": required("bool"),
+        "reason": optional("str"),
+        "spec": required("nested"),
+        "id": optional("str"),
     },
 }
 
@@ -612,6 +620,8 @@ _EXAMPLES: dict[str, dict[str, Any]] = {
     "faults": {"v": 1, "spec": {"default": {"delay": "5ms", "drop": 0.05},
                                 "link": [{"from": 1, "to": 2, "drop": 0.5, "reorder": True}]}},
     "stop": {"v": 1, "k": 15000, "t": 30.0, "reason": "duration reached"},
+    "faults_ack": {"v": 1, "k": 2500, "t": 5.0, "ok": True, "spec": {"between": [2, 3],
+                                                                      "drop": 0.5}},
 }
 assert set(_EXAMPLES) == KINDS
 

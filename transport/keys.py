@@ -11,6 +11,7 @@ Keys (builder -> ``parse_key`` kind)::
     NS/agent/<i>/share       share_key(ns, i)        "share"
     NS/agent/<i>/estimate    estimate_key(ns, i)     "estimate"
     NS/agent/<i>/command     command_key(ns, i)      "command"
+    NS/agent/<i>/faults_ack  faults_ack_key(ns, i)   "faults_ack"
     NS/ctl/faults            faults_key(ns)          "faults"
     NS/ctl/stop              stop_key(ns)            "stop"
     NS/alive/agent/<i>       alive_agent_key(ns, i)  "alive_agent"
@@ -30,11 +31,11 @@ _FORBIDDEN_CHARS = frozenset("*$#?")
 
 #: Kinds of key that carry a codec payload (the rest are liveliness tokens).
 PAYLOAD_KINDS = frozenset(
-    {"meas", "truth", "status", "share", "estimate", "command", "faults", "stop"}
+    {"meas", "truth", "status", "share", "estimate", "command", "faults", "stop", "faults_ack"}
 )
 LIVELINESS_KINDS = frozenset({"alive_agent", "alive_rig"})
 
-_AGENT_LEAVES = frozenset({"share", "estimate", "command"})
+_AGENT_LEAVES = frozenset({"share", "estimate", "command", "faults_ack"})
 _RIG_LEAVES = frozenset({"truth", "status"})
 _CTL_LEAVES = frozenset({"faults", "stop"})
 
@@ -101,6 +102,16 @@ def command_key(ns: str, agent_id: int) -> str:
 def faults_key(ns: str) -> str:
     """New fault settings, applied at once."""
     return f"{validate_namespace(ns)}/ctl/faults"
+
+
+def faults_ack_key(ns: str, agent_id: int) -> str:
+    """Agent ``agent_id``'s answer to a fault change (the rig time it took effect, or why not)."""
+    return f"{validate_namespace(ns)}/agent/{_agent_chunk(agent_id)}/faults_ack"
+
+
+def faults_ack_wildcard(ns: str) -> str:
+    """Every agent's answers to fault changes."""
+    return f"{validate_namespace(ns)}/agent/*/faults_ack"
 
 
 def stop_key(ns: str) -> str:

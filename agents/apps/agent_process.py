@@ -84,6 +84,8 @@ class AgentNode:
         self.share_pub = Publisher(session, keys.share_key(ns, self.i), "share", validate=False)
         self.estimate_pub = Publisher(session, keys.estimate_key(ns, self.i), "estimate",
                                       validate=False)
+        self.ack_pub = Publisher(session, keys.faults_ack_key(ns, self.i), "faults_ack")
+        self.acks: dict[str, dict[str, Any]] = {}  # fault change id -> our answer
         self.inbox = ThreadInbox()
         self.rejects = self.runtime.rejects
         self.neighbour_rejects = {j: RejectCounter(f"agent {self.i} from {j}")
@@ -108,6 +110,7 @@ class AgentNode:
         self.inbox.close()
         self.share_pub.close()
         self.estimate_pub.close()
+        self.ack_pub.close()
         with contextlib.suppress(Exception):
             self.token.undeclare()
 
@@ -177,13 +180,26 @@ class AgentNode:
         msg = decode_or_count("faults", r.payload, self.rejects, r.key)
         if msg is None:
             return
+        change_id = msg.get("id")
+        if change_id is not None and change_id in self.acks:  # a repeat: answer again
+            self._publish(self.ack_pub, self.acks[change_id])
+            return
         topo = self.opts.topology
+        est = self.estimator
+        ack: dict[str, Any] = {"v": 1, "k": est.k or 0, "t": est.t or 0.0, "spec": msg["spec"]}
+        if change_id is not None:
+            ack["id"] = change_id
         try:
             change = parse_fault_change(msg["spec"], agents=topo.agents, edges=topo.edges)
         except FaultSpecError as exc:
+            # Judged against this run's topology: say why, so `agents faults set` can tell.
             self.rejects.add("bad fault change", str(exc))
-            return
-        self.runtime.faults_changed(change)
+            ack.update(ok=False, reason=str(exc))
+        else:
+            ack.update(ok=True, t=self.runtime.faults_changed(change))
+        if change_id is not None:
+            self.acks[change_id] = ack
+        self._publish(self.ack_pub, ack)
 
     def _on_stop(self, r: Received) -> None:
         msg = decode_or_count("stop", r.payload, self.rejects, r.key)

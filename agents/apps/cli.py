@@ -409,6 +409,26 @@ def hardware(
     raise typer.Exit(code)
 
 
+@app.command()
+def router(
+    listen: Annotated[list[str] | None, typer.Option(
+        "--listen", help="Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default: "
+        "the --zenoh-config file's, else tcp/127.0.0.1:7447).")] = None,
+    zenoh_config: ZenohConfigOpt = None,
+    connect: ConnectOpt = None,
+    namespace: NamespaceOpt = "rospo",
+) -> None:
+    """A Zenoh router alone (no zenohd needed), until Ctrl-C or SIGTERM: the fixed point of a
+    multi-host run that hosts' agents and hardware connect to."""
+    from agents.apps.router import RouterOptions, run_router
+    from transport.keys import validate_namespace
+
+    validate_namespace(namespace)
+    code = run_router(RouterOptions(listen=tuple(listen or ()), zenoh_config=zenoh_config,
+                                    connect=tuple(connect or ()), namespace=namespace))
+    raise typer.Exit(code)
+
+
 faults_app = typer.Typer(help="Change the network faults of a running experiment.",
                          no_args_is_help=True)
 app.add_typer(faults_app, name="faults")
@@ -428,30 +448,43 @@ def faults_set(
     duplicate: opt.DuplicateOpt = None,
     reorder: Annotated[bool | None, typer.Option("--reorder/--no-reorder", help="Let messages "
                                                  "overtake.")] = None,
-    topology: opt.TopologyOpt = "line4",
+    topology: Annotated[str | None, typer.Option(
+        "--topology", help="Check the change against this topology before sending it (the "
+        "running agents check it against their own in any case).")] = None,
+    timeout: Annotated[str, typer.Option("--timeout", help="How long to wait for the agents' "
+                                         "answers.")] = "5s",
     namespace: NamespaceOpt = "rospo",
     zenoh_config: ZenohConfigOpt = None,
     connect: ConnectOpt = None,
 ) -> None:
-    """Publish a fault change on NS/ctl/faults: every agent applies it at once (and it is
-    recorded)."""
-    from transport.bridge import Publisher
+    """Change the faults of a running experiment: every running agent applies the change at
+    once, answers with the rig time it took effect from (printed), or says why it refused it
+    (exit status 1). Sent on NS/ctl/faults, so recordings keep it."""
+    from agents.apps.fault_change import send_fault_change
     from transport.fault_spec import fault_change_from_cli
-    from transport.keys import faults_key
-    from transport.session import open_session, peer_config
 
-    topo = opt.topology(topology)
+    topo = opt.topology(topology) if topology is not None else None
     spec = fault_change_from_cli(link=link, reset=reset, delay=delay, jitter=jitter,
                                  distribution=distribution, drop=drop, burst=burst,
-                                 duplicate=duplicate, reorder=reorder, agents=topo.agents,
-                                 edges=topo.edges)
-    with open_session(peer_config(connect=connect or None, config_file=zenoh_config)) as s:
-        pub = Publisher(s, faults_key(namespace), "faults")
-        time.sleep(0.3)  # let the subscribers' routes settle before the one-shot message
-        pub.put({"v": 1, "spec": spec})
-        time.sleep(0.2)
-        pub.close()
-    err_console.print(f"fault change published on {faults_key(namespace)}: {spec}")
+                                 duplicate=duplicate, reorder=reorder,
+                                 agents=topo.agents if topo else None,
+                                 edges=topo.edges if topo else None)
+    answers = send_fault_change(spec, namespace=namespace, connect=connect or None,
+                                zenoh_config=zenoh_config,
+                                timeout_s=opt.duration(timeout, "--timeout"))
+    refused = False
+    for agent, ack in sorted(answers.items()):
+        if ack is None:
+            err_console.print(f"agent {agent}: no answer")
+            refused = True
+        elif ack["ok"]:
+            err_console.print(f"agent {agent}: applied from rig time t = {ack['t']:.3f} s")
+        else:
+            err_console.print(f"agent {agent}: refused: {ack.get('reason', '')}")
+            refused = True
+    err_console.print(f"fault change {spec}")
+    if refused:
+        raise typer.Exit(1)
 
 
 _register_sweep_commands()
