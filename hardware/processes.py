@@ -98,8 +98,8 @@ def describe_exit(code: int) -> str:
     return f"exit status {code}"
 
 
-async def stop_all(children: Sequence[ManagedProcess], *, grace_s: float = 3.0,
-                   term_s: float = 2.0) -> None:
+async def stop_all(children: Sequence[ManagedProcess], *, grace_s: float = 1.0,
+                   term_s: float = 0.5) -> None:
     """After the stop message: wait `grace_s` for the children to leave, then SIGTERM, wait
     `term_s`, then SIGKILL and reap. Never returns with a child still running."""
     for sig, wait in ((None, grace_s), (signal.SIGTERM, term_s), (signal.SIGKILL, 5.0)):

@@ -113,9 +113,24 @@ class _Handoff(Generic[T]):
         if n:
             self.producer_drops[reason] += n
 
-    def drain_and_close(self) -> None:
-        """Deliver everything still pending, then refuse further items (loop thread only)."""
-        self._drain()
+    def drain_and_close(self, budget_s: float | None = None) -> None:
+        """Deliver what is still pending, then refuse further items (loop thread only). With a
+        `budget_s`, stop delivering after that long: the rest is dropped, counted "stopped"
+        (a loaded machine's backlog must not hold up a stop)."""
+        if budget_s is None:
+            self._drain()
+        else:
+            deadline = time.monotonic() + budget_s
+            pending, deliver = self._pending, self._deliver
+            while pending and time.monotonic() < deadline:
+                for _ in range(min(len(pending), 256)):
+                    try:
+                        deliver(pending.popleft())
+                    except asyncio.QueueFull:
+                        self.delivery_drops["queue full"] += 1
+            if pending:
+                self.delivery_drops["stopped"] += len(pending)
+                pending.clear()
         self.closed = True
 
     def _drain(self) -> None:
@@ -164,11 +179,12 @@ class Subscription:
         """Samples dropped so far, per reason (loop closed, backlog full, queue full, ...)."""
         return self._handoff.dropped
 
-    def close(self, *, drain: bool = False) -> None:
+    def close(self, *, drain: bool = False, budget_s: float | None = None) -> None:
         """Undeclare the Zenoh subscriber and stop delivering (idempotent).
 
         With ``drain`` (call from the loop thread) samples already handed off are delivered
-        first; without, they are dropped and counted as ``"closed"``.
+        first (for at most ``budget_s`` if given; the rest are counted as ``"stopped"``);
+        without, they are dropped and counted as ``"closed"``.
         """
         subscriber, self._subscriber = self._subscriber, None
         if subscriber is not None:
@@ -176,7 +192,7 @@ class Subscription:
             with contextlib.suppress(zenoh.ZError):
                 subscriber.undeclare()
         if drain:
-            self._handoff.drain_and_close()
+            self._handoff.drain_and_close(budget_s)
         else:
             self._handoff.closed = True
 

@@ -34,6 +34,10 @@ from transport.session import open_session, router_config
 
 log = logging.getLogger(__name__)
 
+# A stop must be quick on a loaded machine (Ctrl-C: everything gone within 2 s): the recording
+# writes what arrived before the stop for at most this long, and counts the rest as dropped.
+RECORD_STOP_BUDGET_S = 0.5
+
 
 @dataclass
 class UpOptions:
@@ -247,7 +251,7 @@ class Supervisor:
                 if o.summary is not None:
                     write_summary(o.summary, summary)
                 if recording is not None:
-                    recording.close(summary)
+                    recording.close(summary, budget_s=RECORD_STOP_BUDGET_S)
                 stop_pub.close()
                 for sub in self._subs:
                     sub.close()

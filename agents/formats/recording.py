@@ -18,7 +18,7 @@ Layout of a recording:
   values given to the recorder are stored as JSON text.
 
 Killed runs: messages go into small chunks, each finished and handed to the OS at least every
-``flush_interval_s`` (0.5 s) or ``flush_every`` messages, so a SIGKILLed run leaves a file whose
+``flush_interval_s`` (0.25 s) or ``flush_every`` messages, so a SIGKILLed run leaves a file whose
 every flushed chunk reads back (:func:`read_recording` stops cleanly at the torn tail).
 """
 
@@ -53,7 +53,7 @@ REJECTED_KEEP_BYTES = 1024
 ALIVE_KIND = "alive"
 REJECTED_KIND = "rejected"
 
-DEFAULT_FLUSH_INTERVAL_S = 0.5
+DEFAULT_FLUSH_INTERVAL_S = 0.25  # a SIGKILLed run loses at most ~this, plus the loop's lateness
 DEFAULT_FLUSH_EVERY = 2000
 DEFAULT_CHUNK_SIZE = 256 * 1024
 # A record longer than this in a recording is corruption, not data (our chunks are ~256 KiB).
@@ -328,13 +328,19 @@ class ZenohRecording:
         """Samples lost between Zenoh and the recorder, per reason."""
         return dict(Counter(self._data.dropped) + Counter(self._alive.dropped))
 
-    def close(self, summary: Mapping[str, Any] | None = None) -> None:
-        """Stop recording (delivering what already arrived) and finish the file."""
+    def close(self, summary: Mapping[str, Any] | None = None,
+              budget_s: float | None = None) -> None:
+        """Stop recording and finish the file. What already arrived is written first — for at
+        most `budget_s` if given; the rest is dropped and counted (``dropped["stopped"]``)."""
         if self._timer is not None:
             self._timer.cancel()
             self._timer = None
-        self._data.close(drain=True)
-        self._alive.close(drain=True)
+        self._data.close(drain=True, budget_s=budget_s)
+        self._alive.close(drain=True, budget_s=budget_s)
+        lost = self.dropped.get("stopped", 0)
+        if lost:
+            log.warning("recording: %d messages that arrived before the stop were not written "
+                        "(the machine was behind)", lost)
         self.recorder.close(summary)
 
     def __enter__(self) -> ZenohRecording:
