@@ -58,7 +58,7 @@ async def measure(seconds: float, rate_hz: float, profile: str, n_agents: int) -
     def on_sample(item: Received) -> None:
         kind, agent = keys.parse_key(ns, item.key)
         if kind == "meas" and agent == 1:
-            msg = codec.decode("meas", item.payload)
+            msg = codec.decode_batch("meas", item.payload)[-1]
             meas_rx.append((msg["k"], item.rx_ns, msg["wall"]))
         elif kind == "status":
             statuses.append(codec.decode("status", item.payload))

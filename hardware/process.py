@@ -87,7 +87,8 @@ class HardwareOptions:
     duration_s: rig time after which to stop (None: until told); namespace: key prefix; connect:
     Zenoh endpoints (empty: the local router); zenoh_config: a JSON5 file; control: closed loop
     (apply the agents' commands); wait_for_agents / wait_timeout_s: wait for every agent's
-    liveliness token before the first tick, at most this long (s).
+    liveliness token before the first tick, at most this long (s); batch_ticks: measurements
+    go out B ticks at a time, one sample per agent after ticks with k mod B = B-1.
     """
 
     rig: str = "sim"
@@ -104,6 +105,7 @@ class HardwareOptions:
     control: bool = False
     wait_for_agents: bool = True
     wait_timeout_s: float = 30.0
+    batch_ticks: int = 1
 
     def validate(self) -> None:
         """Raise :class:`HardwareError` naming the first option that cannot work."""
@@ -121,6 +123,9 @@ class HardwareOptions:
                                 f"got {self.rate_hz!r}")
         if self.duration_s is not None and not (_is_number(self.duration_s) and self.duration_s > 0):
             raise HardwareError(f"--duration must be positive, got {self.duration_s!r}")
+        if type(self.batch_ticks) is not int or not 1 <= self.batch_ticks <= codec.MAX_BATCH:
+            raise HardwareError(f"--batch must be a whole number of ticks in [1, "
+                                f"{codec.MAX_BATCH}], got {self.batch_ticks!r}")
         if not (_is_number(self.wait_timeout_s) and self.wait_timeout_s > 0):
             raise HardwareError(f"the wait timeout must be positive, got {self.wait_timeout_s!r}")
         try:
@@ -220,6 +225,7 @@ class _Run:
         ns = opts.namespace
         # References kept on self: Zenoh undeclares what gets garbage-collected.
         self.token = declare_alive(session, keys.alive_rig_key(ns))
+        self.pending_meas: dict[int, list[dict[str, Any]]] = {a: [] for a in opts.agents}
         self.meas_pubs = {a: Publisher(session, keys.meas_key(ns, a), "meas")
                           for a in opts.agents}
         self.truth_pub = Publisher(session, keys.truth_key(ns), "truth")
@@ -356,17 +362,18 @@ class _Run:
             self.failed = True
             self.request_stop(f"rig failure: {' '.join(str(exc).split()) or type(exc).__name__}")
             return
-        wall = time.time
-        put = self._put
-        for agent, pub in self.meas_pubs.items():
+        pending = self.pending_meas
+        for agent in self.meas_pubs:
             m = rig_tick.meas.get(agent)
             if m is None:
                 self.publish_errors.add("meas: missing from the rig tick", str(agent))
                 continue
-            put(pub, {"v": 1, "k": k, "t": t, "f": [m.f[0], m.f[1]], "vel": [m.vel[0], m.vel[1]],
-                      "tau": m.tau, "wall": wall()})
+            pending[agent].append({"v": 1, "k": k, "t": t, "f": [m.f[0], m.f[1]],
+                                   "vel": [m.vel[0], m.vel[1]], "tau": m.tau})
+        if k % self.opts.batch_ticks == self.opts.batch_ticks - 1:
+            self.publish_measurements()
         if rig_tick.truth is not None:
-            put(self.truth_pub, {"v": 1, "k": k, "t": t, **rig_tick.truth})
+            self._put(self.truth_pub, {"v": 1, "k": k, "t": t, **rig_tick.truth})
         self.last_k, self.last_t = k, t
         self.last_status = rig_tick.status
         fault = rig_tick.status.get("fault")
@@ -378,6 +385,23 @@ class _Run:
             # the run.
             self.failed = True
             self.request_stop(f"rig fault: {fault}")
+
+    def publish_measurements(self) -> None:
+        """Send every agent's pending measurements (one sample each), stamped with the wall
+        time of sending (`wall`: latency downstream)."""
+        for agent, msgs in self.pending_meas.items():
+            if not msgs:
+                continue
+            wall = time.time()
+            for m in msgs:
+                m["wall"] = wall
+            try:
+                self.meas_pubs[agent].put_batch(msgs)
+            except codec.MessageError as exc:
+                self.publish_errors.add(f"meas: {exc.reason}")
+            except zenoh.ZError as exc:
+                self.publish_errors.add("meas: zenoh error", str(exc))
+            msgs.clear()
 
     def _put(self, pub: Publisher, msg: dict[str, Any]) -> None:
         try:
@@ -410,6 +434,7 @@ class _Run:
         except Exception as exc:
             self.failed = True
             log.error("stopping the rig failed: %s", exc, exc_info=log.isEnabledFor(logging.DEBUG))
+        self.publish_measurements()  # a batch cut short by the stop
         self.publish_status("stopped", reason)
         if self.duration_reached and reason == DURATION_REACHED and self.n_ticks is not None:
             self._put(self.stop_pub, {"v": 1, "k": self.n_ticks, "t": self.n_ticks * self.period,

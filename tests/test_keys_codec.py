@@ -443,3 +443,46 @@ def test_reject_counter_counts_per_reason_and_logs_each_reason_once(caplog):
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 2
     assert "meas: bad msgpack" in warnings[0] and "rospo/rig/meas/1" in warnings[0]
+
+
+# --- batches (version 2) ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", sorted(codec.BATCH_KINDS))
+def test_a_batch_round_trips_and_a_single_message_stays_version_1(kind):
+    msgs = [dict(codec.example(kind), k=k, t=k * 0.002) for k in range(10)]
+    (payload,) = codec.encode_batch(kind, msgs)
+    assert msgpack.unpackb(payload)["v"] == 2
+    assert [m["k"] for m in codec.decode_batch(kind, payload)] == list(range(10))
+    (single,) = codec.encode_batch(kind, msgs[:1])
+    assert codec.decode(kind, single)["k"] == 0  # a version-1 reader reads it
+    assert codec.decode_batch(kind, single) == [codec.decode(kind, single)]
+    with pytest.raises(codec.MessageError):
+        codec.decode(kind, payload)  # ... and refuses a batch, not misreads it
+
+
+@pytest.mark.parametrize("batch", [[], "not a list", [1, 2], list(range(codec.MAX_BATCH + 1))])
+def test_a_malformed_batch_is_refused(batch):
+    payload = msgpack.packb({"v": 2, "batch": batch})
+    with pytest.raises(codec.MessageError):
+        codec.decode_batch("meas", payload)
+
+
+def test_one_bad_item_refuses_the_whole_batch_and_is_counted():
+    good = codec.example("meas")
+    bad = dict(good, f=[float("nan"), 0.0])
+    payload = msgpack.packb({"v": 2, "batch": [good, bad]})
+    rejects = codec.RejectCounter()
+    assert codec.decode_batch_or_count("meas", payload, rejects) == []
+    assert rejects.total == 1
+
+
+def test_long_batches_split_into_payloads_under_the_size_limit():
+    share = codec.example("share")
+    share["zij"] = {str(j): [0.1, 0.2] for j in range(1, 200)}  # a large share
+    msgs = [dict(share, k=k) for k in range(150)]
+    payloads = codec.encode_batch("share", msgs)
+    assert len(payloads) > 150 // codec.MAX_BATCH
+    assert all(len(p) <= codec.MAX_PAYLOAD_BYTES for p in payloads)
+    ks = [m["k"] for p in payloads for m in codec.decode_batch("share", p)]
+    assert ks == list(range(150))

@@ -52,18 +52,20 @@ def packed(est: Estimate) -> bytes:
     return msgpack.packb(estimate_to_wire(est), use_bin_type=True)
 
 
-def offline(topo, ticks: list[Tick], plan: FaultPlan) -> dict[int, list[bytes]]:
+def offline(topo, ticks: list[Tick], plan: FaultPlan, batch: int = 1) -> dict[int, list[bytes]]:
     out: dict[int, list[bytes]] = {i: [] for i in topo.agents}
-    replay(ticks, topo, preset("default"), plan=plan,
+    replay(ticks, topo, preset("default"), plan=plan, batch_ticks=batch,
            on_estimate=lambda est: out[est.agent].append(packed(est)))
     return out
 
 
 def emulated_host(topo, ticks: list[Tick], plan: FaultPlan, *, latency_s: tuple[float, float],
-                  wait_s: float, seed: int) -> tuple[dict[int, list[bytes]], dict[int, int], int]:
-    """Every agent's estimates when the host delivers a share after a random physical latency
+                  wait_s: float, seed: int, batch: int = 1,
+                  ) -> tuple[dict[int, list[bytes]], dict[int, int], int]:
+    """Every agent's estimates when the host delivers a message after a random physical latency
     (half the time under 0.5 ms, otherwise uniform in `latency_s`) and a measurement up to 0.3 ms
-    after its tick. Also: waits that ran out per agent, and how often a measurement was held."""
+    after its batch's last tick. An agent sends the shares of one wake-up in one message. Also:
+    waits that ran out per agent, and how often a measurement was held."""
     rng = random.Random(seed)
     held_back = 0
     link_free: dict[tuple[int, int], float] = {}
@@ -72,7 +74,8 @@ def emulated_host(topo, ticks: list[Tick], plan: FaultPlan, *, latency_s: tuple[
         return rng.uniform(0.0, 5e-4) if rng.random() < 0.5 else rng.uniform(*latency_s)
 
     runtimes = {i: AgentRuntime(i, topo.neighbours(i), topo.n, preset("default"), plan,
-                                RuntimeOptions(wait_s=wait_s)) for i in topo.agents}
+                                RuntimeOptions(wait_s=wait_s, batch_ticks=batch))
+                for i in topo.agents}
     for i, runtime in runtimes.items():  # liveliness tokens come before the rig ticks
         for j in topo.neighbours(i):
             runtime.neighbour_alive(j, True)
@@ -85,31 +88,38 @@ def emulated_host(topo, ticks: list[Tick], plan: FaultPlan, *, latency_s: tuple[
         heapq.heappush(events, (when, seq, kind, agent, item))
         seq += 1
 
-    for tick in ticks:
-        for i in topo.agents:  # the rig publishes at t_k; each agent hears it a little later
-            schedule(tick.t + rng.uniform(0.0, 3e-4), "meas", i, tick.by_agent[i])
+    for first in range(0, len(ticks), batch):  # the rig publishes a batch after its last tick
+        group = ticks[first:first + batch]
+        for i in topo.agents:  # ... and each agent hears it a little later
+            when = group[-1].t + rng.uniform(0.0, 3e-4)
+            for tick in group:
+                schedule(when, "meas", i, tick.by_agent[i])
 
     def step_ready(i: int, now: float) -> None:
         nonlocal held_back
         runtime = runtimes[i]
         held = runtime.next_step(now)
         held_back += held is None and bool(runtime.held)
+        shares = []
         while held is not None:
             share, est = runtime.step(held.meas)
             out[i].append(packed(est))
+            shares.append(share)
+            held = runtime.next_step(now)
+        if shares:
             for j in topo.neighbours(i):  # one publisher's samples keep their order (Zenoh)
                 arrival = max(now + latency(), link_free.get((i, j), 0.0))
                 link_free[(i, j)] = arrival
-                schedule(arrival, "share", j, share)
-            held = runtime.next_step(now)
+                schedule(arrival, "shares", j, shares)
 
     while events:
         now, _, kind, i, item = heapq.heappop(events)
         runtime = runtimes[i]
         if kind == "meas":
             runtime.measurement(item, now)  # type: ignore[arg-type]
-        elif kind == "share":
-            runtime.share(item, now)  # type: ignore[arg-type]
+        elif kind == "shares":
+            for share in item:  # type: ignore[attr-defined]
+                runtime.share(share, now)
         else:  # a held measurement's wait ran out
             pass
         step_ready(i, now)
@@ -133,6 +143,24 @@ def test_live_host_and_replay_give_byte_identical_estimates(topology: str, name:
     for i in topo.agents:
         assert len(live[i]) == len(ticks)
         assert live[i] == expected[i], f"agent {i}: live and offline differ"
+
+
+@pytest.mark.parametrize("batch", [4, 7])
+def test_batched_host_and_replay_give_byte_identical_estimates(batch: int) -> None:
+    """Measurements come B ticks at a time and each agent sends a wake-up's shares in one
+    message: replay with the same B sees the very same deliveries."""
+    topo, ticks = simulated("ring:5", duration_s=4.0)
+    plan = PLANS["delay, jitter, loss, duplicates, reordering"]
+    expected = offline(topo, ticks, plan, batch=batch)
+    # Latencies up to a batch period (but under it): the wait now spans a batch.
+    period = batch * TS
+    live, expired, held_back = emulated_host(topo, ticks, plan, batch=batch, wait_s=math.inf,
+                                             latency_s=(0.8 * period, 0.99 * period), seed=4)
+    assert set(expired.values()) == {0} and held_back > 0
+    for i in topo.agents:
+        assert live[i] == expected[i], f"agent {i}: live and offline differ"
+    # On an ideal network batching does change when a share is seen:
+    assert offline(topo, ticks, FaultPlan(), batch=batch) != offline(topo, ticks, FaultPlan())
 
 
 def test_the_wait_is_what_makes_them_identical() -> None:

@@ -312,6 +312,15 @@ class Publisher:
             key, express=express, priority=priority, congestion_control=congestion_control
         )
 
+    def put_batch(self, msgs: list[dict[str, Any]]) -> None:
+        """Send ``msgs`` (oldest first) in as few samples as the codec's batches allow: one
+        version-1 sample for a single message (codec.encode_batch)."""
+        if self._publisher is None:
+            raise RuntimeError(f"publisher for {self.key!r} is closed")
+        for payload in codec.encode_batch(self.kind, msgs, validate_first=self.validate):
+            self._publisher.put(payload)
+        self.sent += len(msgs)
+
     def put(self, msg: Mapping[str, Any]) -> None:
         """Encode ``msg`` (:class:`codec.MessageError` if it does not fit its schema) and send."""
         if self._publisher is None:

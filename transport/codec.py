@@ -16,6 +16,12 @@ Rules shared by all kinds (unless a schema says otherwise):
 - keys the schema does not know are kept untouched (forward compatibility);
 - optional fields with a default are filled in on decode (``meas.tau`` = 0.0).
 
+Batches (version 2, for ``meas`` and ``share``: :data:`BATCH_KINDS`): ``{"v": 2, "batch":
+[m1, m2, ...]}`` carries up to :data:`MAX_BATCH` version-1 messages of the kind, oldest first, so
+that a sender can put several ticks in one sample (a wake-up, a decode and a publish per batch,
+not per tick). :func:`decode_batch` reads both versions; a batch with one bad item is refused
+whole. Recordings store the items one by one, so their readers only ever see version 1.
+
 Anything else raises :class:`MessageError` whose ``reason`` is a short, bounded string such as
 ``"missing field 'f'"``, suitable as a counter key (:class:`RejectCounter`).
 """
@@ -34,6 +40,9 @@ import msgpack
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
+BATCH_VERSION = 2
+BATCH_KINDS = frozenset({"meas", "share"})
+MAX_BATCH = 64
 MAX_PAYLOAD_BYTES = 64 * 1024
 # Nesting bound of free-form payload parts (fault specs): deep enough for any real spec,
 # shallow enough that a hostile payload cannot exhaust the Python stack.
@@ -493,6 +502,65 @@ def decode(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]
     return msg
 
 
+def decode_batch(kind: str, payload: bytes | bytearray | memoryview) -> list[dict[str, Any]]:
+    """The ``kind`` messages of a payload: one for version 1, every item of a version-2 batch
+    (oldest first). Raises :class:`MessageError` as :func:`decode` does, and for a batch that
+    is not a list of 1 to :data:`MAX_BATCH` valid version-1 messages."""
+    if kind not in BATCH_KINDS:
+        return [decode(kind, payload)]
+    validator = _VALIDATORS[kind]
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError("payload too large")
+    try:
+        msg = _unpackb(payload, raw=False)
+    except Exception:
+        raise MessageError("bad msgpack") from None
+    if msg.__class__ is dict and msg.get("v") == BATCH_VERSION:
+        items = msg.get("batch")
+        if items.__class__ is not list or not 1 <= len(items) <= MAX_BATCH:
+            raise MessageError(f"field 'batch': expected a list of 1 to {MAX_BATCH} messages")
+        for item in items:
+            validator(item, True)
+        return items
+    validator(msg, True)
+    return [msg]
+
+
+def encode_batch(kind: str, msgs: list[dict[str, Any]], *,
+                 validate_first: bool = True) -> list[bytes]:
+    """Payloads carrying ``msgs`` (oldest first): one version-1 payload for one message, else
+    version-2 batches of at most :data:`MAX_BATCH` messages, split further where one would
+    exceed :data:`MAX_PAYLOAD_BYTES`."""
+    if not msgs:
+        return []
+    if len(msgs) == 1 or kind not in BATCH_KINDS:
+        return [encode(kind, m, validate_first=validate_first) for m in msgs]
+    items = []
+    for m in msgs:
+        if "v" not in m:
+            m = {"v": SCHEMA_VERSION, **m}
+        if validate_first:
+            validate(kind, m)
+        items.append(m)
+    out: list[bytes] = []
+    for start in range(0, len(items), MAX_BATCH):
+        out += _pack_batch(kind, items[start:start + MAX_BATCH])
+    return out
+
+
+def _pack_batch(kind: str, items: list[dict[str, Any]]) -> list[bytes]:
+    try:
+        payload = _packb({"v": BATCH_VERSION, "batch": items}, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise MessageError(f"cannot pack: {exc}") from None
+    if len(payload) <= MAX_PAYLOAD_BYTES:
+        return [payload]
+    if len(items) == 1:
+        raise MessageError("payload too large")
+    half = len(items) // 2
+    return _pack_batch(kind, items[:half]) + _pack_batch(kind, items[half:])
+
+
 class RejectCounter:
     """Counts rejected inputs per reason; logs the first of each reason as a warning.
 
@@ -533,6 +601,17 @@ def decode_or_count(
     except MessageError as exc:
         rejects.add(f"{kind}: {exc.reason}", source)
         return None
+
+
+def decode_batch_or_count(
+    kind: str, payload: bytes | bytearray | memoryview, rejects: RejectCounter, source: str = ""
+) -> list[dict[str, Any]]:
+    """:func:`decode_batch`, but a bad payload is counted in ``rejects`` and yields nothing."""
+    try:
+        return decode_batch(kind, payload)
+    except MessageError as exc:
+        rejects.add(f"{kind}: {exc.reason}", source)
+        return []
 
 
 # --- JSON schemas (for the MCAP recorder / Foxglove) ---------------------------------------------

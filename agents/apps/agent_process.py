@@ -38,7 +38,7 @@ from hardware.processes import supervisor_gone
 from topologies import Topology
 from transport import keys
 from transport.bridge import Publisher, Received, declare_alive
-from transport.codec import MessageError, RejectCounter, decode_or_count
+from transport.codec import MessageError, RejectCounter, decode_batch_or_count, decode_or_count
 from transport.fault_spec import FaultSpecError, parse_fault_change
 from transport.faults import FaultPlan
 from transport.inbox import ThreadInbox
@@ -62,6 +62,7 @@ class AgentOptions:
     wait_s: float = 0.001
     estimate_every: int = 5
     health_period_s: float = 0.2
+    batch_ticks: int = 1
 
 
 class AgentNode:
@@ -77,7 +78,8 @@ class AgentNode:
         self.neighbours = topo.neighbours(self.i)
         cfg = opts.config or preset(opts.estimator).with_rate(opts.rate_hz)
         self.runtime = AgentRuntime(self.i, self.neighbours, topo.n, cfg, opts.plan,
-                                    RuntimeOptions(silence_s=opts.silence_s, wait_s=opts.wait_s))
+                                    RuntimeOptions(silence_s=opts.silence_s, wait_s=opts.wait_s,
+                                                   batch_ticks=opts.batch_ticks))
         self.estimator = self.runtime.estimator
         ns = opts.namespace
         # Our own messages, 1 000 a second: receivers validate them, the encoder need not.
@@ -155,24 +157,21 @@ class AgentNode:
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_meas(self, r: Received) -> None:
-        msg = decode_or_count("meas", r.payload, self.rejects, r.key)
-        if msg is None:
-            return
         now = time.monotonic()
-        self.runtime.measurement(measurement_from_wire(msg), now, msg.get("wall"))
+        for msg in decode_batch_or_count("meas", r.payload, self.rejects, r.key):
+            self.runtime.measurement(measurement_from_wire(msg), now, msg.get("wall"))
         self._step_ready(now)
 
     def _on_share(self, j: int, r: Received) -> None:
-        msg = decode_or_count("share", r.payload, self.neighbour_rejects[j], r.key)
-        if msg is None:
-            return
-        try:
-            share = share_from_wire(j, msg)
-        except (ValueError, TypeError, KeyError) as exc:
-            self.neighbour_rejects[j].add("bad share", str(exc))
-            return
+        rejects = self.neighbour_rejects[j]
         now = time.monotonic()
-        self.runtime.share(share, now)
+        for msg in decode_batch_or_count("share", r.payload, rejects, r.key):
+            try:
+                share = share_from_wire(j, msg)
+            except (ValueError, TypeError, KeyError) as exc:
+                rejects.add("bad share", str(exc))
+                continue
+            self.runtime.share(share, now)
         if self.runtime.held:
             self._step_ready(now)
 
@@ -220,15 +219,24 @@ class AgentNode:
 
     # -- the tick --------------------------------------------------------------------------------
     def _step_ready(self, now: float) -> None:
+        """Step every measurement that is ready; their shares go out together (one sample for
+        a batch, or for the backlog of a host that fell behind: batches grow by themselves)."""
         runtime = self.runtime
         held = runtime.next_step(now)
+        shares: list[dict[str, Any]] = []
         while held is not None:
-            self._step(held.meas, held.extra)
+            shares.append(self._step(held.meas, held.extra))
             held = runtime.next_step(time.monotonic())
+        if shares:
+            try:
+                self.share_pub.put_batch(shares)
+            except MessageError as exc:
+                self.rejects.add("unpublishable share", exc.reason)
 
-    def _step(self, meas: Measurement, wall: float | None) -> None:
+    def _step(self, meas: Measurement, wall: float | None) -> dict[str, Any]:
+        """One tick: step, publish the estimate when due; returns the share to send."""
         share, est = self.runtime.step(meas)
-        self._publish(self.share_pub, share_to_wire(share))
+        wire = share_to_wire(share)
         # Latency: from the rig's publication of the measurement to ours of the share, every
         # tick (the estimate goes out with it, or on every `estimate_every`-th tick).
         lat = None
@@ -238,15 +246,16 @@ class AgentNode:
         now = time.monotonic()
         health = now - self.last_health >= self.opts.health_period_s
         if not health and meas.k % self.opts.estimate_every:
-            return
+            return wire
         out = estimate_to_wire(est)
         if lat is not None:
             out["lat_ms"] = lat * 1e3
-            out["late"] = lat > self.runtime.ts
+            out["late"] = lat > self.runtime.ts * self.opts.batch_ticks
         if health:
             self.last_health = now
             out["health"] = self.health()
         self._publish(self.estimate_pub, out)
+        return wire
 
     def _publish(self, pub: Publisher, msg: dict[str, Any]) -> None:
         """Publish; a message that does not fit its schema (a bug) is counted, not fatal."""

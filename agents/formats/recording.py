@@ -6,6 +6,7 @@ Layout of a recording:
   created on the key's first message; messages JSON-encoded (``message_encoding="json"``)
   with a JSON Schema per message kind (schema encoding ``"jsonschema"``, name
   ``rospo.<kind>``), so Foxglove opens and plots them as they are;
+- one MCAP message per tick: a batch (codec version 2) is stored item by item;
 - ``log_time`` = receive wall time (ns since the Unix epoch); ``publish_time`` = the message's
   rig time ``t`` in ns when it has one (else the receive time); ``sequence`` = tick ``k``;
 - liveliness changes on the token's own key (schema ``rospo.alive``: ``{"alive": bool}``);
@@ -312,13 +313,14 @@ class ZenohRecording:
             self.recorder.write_rejected(item.key, "unknown key", item.payload, item.rx_ns)
             return
         try:
-            msg = codec.decode(kind, item.payload)
+            msgs = codec.decode_batch(kind, item.payload)
         except codec.MessageError as exc:
             reason = f"{kind}: {exc.reason}"
             self.rejects.add(reason, item.key)
             self.recorder.write_rejected(item.key, reason, item.payload, item.rx_ns)
             return
-        self.recorder.write(item.key, kind, msg, item.rx_ns)
+        for msg in msgs:  # a batch's ticks one by one: readers only ever see version 1
+            self.recorder.write(item.key, kind, msg, item.rx_ns)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         self.recorder.write_alive(key, alive, time.time_ns())

@@ -8,10 +8,11 @@ process (`agents.apps.agent_process`) feeds it from Zenoh on the monotonic clock
 (`agents.runtime.replay`) from a file on rig time. Same events in, same estimates out — the unit
 test `tests/test_runtime.py` checks it byte for byte under several fault settings.
 
-Tick discipline. Measurement k is stepped with the neighbours' shares of ticks < k that the fault
-model of their link (`transport.delivery`) delivers by t_k (rig time: t_send + the drawn delay).
-Before stepping, the runtime holds the measurement until every active neighbour's share of tick
-k-1 has physically arrived, at most `wait_s` on the driver's clock, so that the host's own
+Tick discipline. Measurement k is stepped with the neighbours' shares of ticks before its batch
+(batches of `batch_ticks` ticks; 1: ticks < k) that the fault model of their link
+(`transport.delivery`) delivers by t_k (rig time: t_send + the drawn delay). Before stepping, the
+runtime holds the measurement until every active neighbour's share of the previous batch's last
+tick has physically arrived, at most `wait_s` on the driver's clock, so that the host's own
 scheduling does not masquerade as network delay. When the wait runs out (an overloaded host, a
 neighbour gone quiet) the step goes ahead with what is there, and is counted; the estimator is
 delay-tolerant, so such a step costs accuracy only through what it did not see yet.
@@ -48,6 +49,9 @@ class RuntimeOptions:
     """A neighbour silent this long, while measurements keep coming, loses its edge."""
     wait_s: float = 0.001
     """How long a measurement waits for the neighbours' previous shares."""
+    batch_ticks: int = 1
+    """Ticks per batch: the rig sends measurements, and agents their shares, B ticks at a time
+    (batches aligned on k mod B = 0). A share then becomes visible from the next batch on."""
 
 
 @dataclass
@@ -141,14 +145,25 @@ class AgentRuntime:
                 self._drop(j, "silent", f"no share for {1e3 * (now - seen):.0f} ms")
 
     # -- the tick -------------------------------------------------------------------------------
+    def batch_first(self, k: int) -> int:
+        """The first tick of tick k's batch."""
+        return k - k % self.options.batch_ticks
+
     def waiting(self) -> bool:
         """Whether the next held measurement still waits for a neighbour's previous share."""
         if not self.held:
             return False
-        k = self.held[0].meas.k
+        need = self.batch_first(self.held[0].meas.k) - 1
         arrived, down, alive = self.arrived_k, self.down, self.alive
-        return any(arrived.get(j, -1) < k - 1 for j in self.neighbours
+        return any(arrived.get(j, -1) < need for j in self.neighbours
                    if j not in down and (j in arrived or j in alive))
+
+    def behind(self) -> bool:
+        """Whether a measurement of a later batch than the next one is already held (then the
+        next one does not wait: the host is behind)."""
+        held = self.held
+        return bool(held) and held[-1].meas.k >= self.batch_first(held[0].meas.k) + \
+            self.options.batch_ticks
 
     def deadline(self) -> float | None:
         """When the next held measurement stops waiting (driver's clock), if one is held."""
@@ -159,7 +174,7 @@ class AgentRuntime:
         or a newer measurement is already held."""
         if not self.held:
             return None
-        if len(self.held) == 1 and self.waiting():
+        if not self.behind() and self.waiting():
             if now < self.held[0].arrived_at + self.options.wait_s:
                 return None
             self.waits_expired += 1
@@ -169,14 +184,15 @@ class AgentRuntime:
 
     def step(self, meas: Measurement) -> tuple[Share, Estimate]:
         """Step the estimator with ``meas`` and what the links have delivered by its time."""
-        inbox = [msg for _, msg in self.deliveries.due(meas.t, meas.k)]
+        inbox = [msg for _, msg in self.deliveries.due(meas.t, self.batch_first(meas.k))]
         self.ticks += 1
         return self.estimator.step(meas, inbox)  # type: ignore[arg-type]
 
     def latency_observed(self, seconds: float) -> None:
-        """The driver measured rig publication → our share's publication for the last step."""
+        """The driver measured rig publication → our step for the last tick. Late: more than a
+        batch period (a batch's ticks are stepped one after the other once it arrived)."""
         self.latency.add(seconds)
-        self.late_ticks += seconds > self.ts
+        self.late_ticks += seconds > self.ts * self.options.batch_ticks
 
     # -- edges ----------------------------------------------------------------------------------
     def _drop(self, j: int, why: str, detail: str) -> None:

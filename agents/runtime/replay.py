@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Share
-from agents.runtime.agent_runtime import AgentRuntime
+from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
 from agents.runtime.scoring import ErrorWindow, estimate_errors
 from agents.runtime.tick import Tick
 from hardware.sim.load import Truth
@@ -47,12 +47,15 @@ class ReplayResult:
 
 def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
            plan: FaultPlan | None = None, truths: Sequence[Truth] | None = None,
-           window_s: float = 5.0,
+           window_s: float = 5.0, batch_ticks: int = 1,
            on_estimate: Callable[[Estimate], None] | None = None,
            on_tick: Callable[[int], None] | None = None) -> ReplayResult:
-    """Run the estimators over `ticks`; score against `truths` (one per tick) if given."""
+    """Run the estimators over `ticks`; score against `truths` (one per tick) if given.
+    `batch_ticks`: as the live run did (a share is seen from the next batch of ticks on)."""
     plan = plan or FaultPlan()
-    runtimes = {i: AgentRuntime(i, topo.neighbours(i), topo.n, config, plan) for i in topo.agents}
+    options = RuntimeOptions(batch_ticks=batch_ticks)
+    runtimes = {i: AgentRuntime(i, topo.neighbours(i), topo.n, config, plan, options)
+                for i in topo.agents}
     windows = None
     if truths is not None:
         if not truths:
