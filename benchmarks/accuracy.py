@@ -10,14 +10,8 @@ from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.runtime.accuracy import (
-    CASES,
-    NOISE_FREE_TARGETS,
-    NOISY_TARGETS,
-    UNITS,
-    case_params,
-    run_case,
-)
+from agents.runtime.accuracy import CASES, UNITS, case_params, run_case
+from agents.runtime.targets import NOISE_FREE_TARGETS, NOISY_TARGETS
 
 
 def main() -> None:

@@ -18,7 +18,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from agents.apps.sweep import SimulatedInput, SweepSpec, as_float, load_sweep, render_sweep, run_sweep
+from agents.apps.sweep import run_sweep
+from agents.apps.sweep_page import render_sweep
+from agents.formats.sweep_store import as_float, load_sweep
+from agents.runtime.sweep_grid import SimulatedInput, SweepSpec
 
 FULL = SweepSpec(drops=(0.0, 0.05, 0.1, 0.2, 0.3), delays_s=(0.0, 0.005, 0.01, 0.05),
                  seeds=(1, 2, 3), input=SimulatedInput(duration_s=30.0, noise=0.005))

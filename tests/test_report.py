@@ -22,16 +22,16 @@ from agents.apps.report import (
     phase_segments,
     read_run,
     thin,
-    truth_of,
     windowed_loss,
 )
-from agents.apps.sweep import SimulatedInput, SweepError, SweepSpec, run_sweep
+from agents.apps.sweep import run_sweep
 from agents.estimator import preset
 from agents.formats.recording import Recorder
 from agents.formats.summary import estimate_dict
 from agents.runtime.replay import replay
 from agents.runtime.scoring import QUANTITIES, estimate_errors
 from agents.runtime.simulate import simulate_load
+from agents.runtime.sweep_grid import SimulatedInput, SweepError, SweepSpec
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport import codec, keys
@@ -170,7 +170,7 @@ def test_recording_is_read_whole_and_derived_truth_is_exact(recording) -> None:
     assert run.rejects.total == 1
     assert run.summary is not None and "1->2" in run.summary["links"]
     k = 1234
-    derived = truth_of(run.truth[k])
+    derived = run.truth[k]
     for got, want in zip(derived.z, sim.truths[k].z, strict=True):
         assert got == pytest.approx(want, abs=1e-12)
     assert derived.z_c == pytest.approx(sim.truths[k].z_c, abs=1e-12)

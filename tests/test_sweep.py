@@ -1,5 +1,7 @@
-"""Fault sweeps (agents.apps.sweep, `agents sweep`): a tiny grid in real worker processes, resuming,
-failures, determinism, realised loss, CSV input, plots and the README."""
+"""Fault sweeps (agents.apps.sweep and the modules it runs, `agents sweep`): a tiny grid in real
+worker processes, resuming, failures, determinism, realised loss, CSV input, plots and the README;
+workers that load no command-line machinery; one meaning for an estimator choice, on the command
+line and in a sweep cell."""
 
 from __future__ import annotations
 
@@ -10,6 +12,9 @@ import os
 import re
 import shutil
 import signal
+import subprocess
+import sys
+import textwrap
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,22 +23,18 @@ import typer
 from png_check import assert_png
 from typer.testing import CliRunner
 
+from agents.apps import cli_options
 from agents.apps.cli_sweep import sweep
-from agents.apps.sweep import (
-    COLUMNS,
-    TARGETS,
-    ConvergenceTracker,
-    CsvInput,
-    SimulatedInput,
-    SweepError,
-    SweepSpec,
-    read_rows,
-    run_sweep,
-    tolerated,
-)
+from agents.apps.sweep import run_sweep
+from agents.apps.sweep_stats import tolerated
 from agents.formats.csvfiles import write_measurements, write_truth
+from agents.formats.sweep_store import COLUMNS, read_rows
+from agents.runtime.estimator_choice import CONSENSUS_CHOICES
 from agents.runtime.scoring import QUANTITIES
 from agents.runtime.simulate import simulate_load
+from agents.runtime.sweep_cell import ConvergenceTracker
+from agents.runtime.sweep_grid import CsvInput, SimulatedInput, SweepError, SweepSpec, cell_id
+from agents.runtime.targets import NOISY_TARGETS
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport.fault_spec import FaultSpecError
@@ -96,7 +97,7 @@ def test_ideal_network_cells_estimate_omega_within_target(grid) -> None:
     ideal = [r for r in rows if r["drop"] == "0.0" and r["delay_ms"] == "0.0"]
     assert len(ideal) == 2
     for r in ideal:
-        assert float(r["rms_omega"]) < TARGETS["omega"]
+        assert float(r["rms_omega"]) < NOISY_TARGETS["omega"]
         assert 0 < float(r["conv_omega_s"]) < SECONDS
         assert int(r["dropped"]) == 0 and int(r["delivered"]) == int(r["sent"])
 
@@ -300,6 +301,7 @@ def test_tolerated_is_the_largest_value_up_to_which_every_median_is_within() -> 
     ({"estimators": ("default:nope=1",)}, "no parameter 'nope'"),
     ({"estimators": ("default:consensus_order=two",)}, "expected int"),
     ({"estimators": ("default", " default ")}, "given twice"),
+    ({"estimators": ("default:consensus=second-order",)}, "consensus must be balanced"),
     ({"distributions": ("cauchy",)}, "distribution"),
     ({"input": SimulatedInput(duration_s=0.0)}, "duration"),
     ({"window_s": 0.0}, "window"),
@@ -309,6 +311,61 @@ def test_bad_specs_are_rejected_in_one_line(kwargs: dict, message: str) -> None:
     with pytest.raises(SweepError, match=message) as info:
         SweepSpec(**kwargs)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("preset", ["default", "thesis"])
+@pytest.mark.parametrize("consensus", CONSENSUS_CHOICES)
+def test_a_consensus_choice_means_the_same_on_the_command_line_and_in_a_sweep_cell(
+        preset: str, consensus: str) -> None:
+    """`--estimator P --consensus C` and the sweep variant `P:consensus=C` build one configuration
+    (centroid balancing only with "balanced"), and a variant spelling out what the choice implies
+    is the same cell."""
+    cli = cli_options.estimator_config(preset, 250.0, consensus)
+    spec = SweepSpec(estimators=(f"{preset}:consensus={consensus}",), rate_hz=250.0)
+    (cell,) = spec.cells()
+    assert cell.config(spec.rate_hz) == cli
+    assert cli.consensus == consensus and cli.centroid_balance == (consensus == "balanced")
+    balance = str(consensus == "balanced").lower()
+    (explicit,) = replace(spec, estimators=(
+        f"{preset}:centroid_balance={balance}:consensus={consensus}",)).cells()
+    context = {"rate_hz": spec.rate_hz}
+    assert cell_id(explicit, context) == cell_id(cell, context)
+
+
+def test_a_variant_without_consensus_is_the_preset_as_the_command_line_builds_it() -> None:
+    (cell,) = SweepSpec(estimators=("thesis",)).cells()
+    assert cell.config(500.0) == cli_options.estimator_config("thesis", 500.0)
+    (cell,) = SweepSpec(estimators=("default:consensus_order=3",)).cells()
+    assert cell.config(500.0) == replace(cli_options.estimator_config("default", 500.0),
+                                         consensus_order=3)
+
+
+def test_sweep_workers_load_no_command_line_machinery(tmp_path: Path) -> None:
+    """A worker process imports the worker module and runs cells: neither that nor a cell pulls
+    in typer, rich (the CLI's) or matplotlib (the plots'). Checked in a fresh interpreter, as a
+    spawned worker starts."""
+    code = textwrap.dedent("""
+        import sys
+        from agents.apps.sweep_worker import run_task
+        from agents.runtime.sweep_cell import CellTask
+        from agents.runtime.sweep_grid import SimulatedInput, SweepSpec
+        from topologies import load_topology
+
+        spec = SweepSpec(drops=(0.1,), input=SimulatedInput(duration_s=0.2), window_s=0.1)
+        topo = load_topology(spec.topology)
+        (cell,) = spec.cells()
+        task = CellTask("0123456789abcdef", cell, (topo.name, topo.agents, topo.edges),
+                        spec.input, spec.input.describe(), spec.rate_hz, spec.window_s,
+                        spec.reorder, tuple(spec.targets.items()))
+        outcome = run_task(task)
+        assert outcome.row["error"] == "", outcome.row["error"]
+        loaded = {m.partition(".")[0] for m in sys.modules}
+        print(sorted(loaded & {"typer", "click", "rich", "matplotlib"}))
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
 
 
 def test_run_sweep_rejects_what_cannot_run_at_all(tmp_path: Path) -> None:

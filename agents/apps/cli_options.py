@@ -1,15 +1,18 @@
-"""Options shared by several `agents` commands, and their conversion into project objects."""
+"""Options shared by several `agents` commands, and their conversion into project objects.
+
+`estimator_config` and `load_params` are the runtime's (agents.runtime.estimator_choice,
+agents.runtime.load_choice), shared with the sweep's worker processes, which must not load typer.
+"""
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from agents.estimator import EstimatorConfig, preset
-from hardware.sim.load import LoadParams
+from agents.runtime.estimator_choice import estimator_config as estimator_config
+from agents.runtime.load_choice import load_params as load_params
 from topologies import Topology, load_topology
 from transport.fault_spec import FaultSpecError, faults_from_cli, load_fault_plan, parse_duration
 from transport.faults import FaultPlan
@@ -44,17 +47,6 @@ def topology(spec: str) -> Topology:
     return load_topology(spec)
 
 
-def estimator_config(name: str, rate_hz: float, consensus: str | None = None) -> EstimatorConfig:
-    if rate_hz <= 0:
-        raise ValueError(f"--rate must be positive, got {rate_hz}")
-    cfg = preset(name).with_rate(rate_hz)
-    if consensus is not None:
-        if consensus not in ("balanced", "first-order", "pi"):
-            raise ValueError(f"--consensus must be balanced, first-order or pi, got {consensus!r}")
-        cfg = replace(cfg, consensus=consensus, centroid_balance=consensus == "balanced")
-    return cfg
-
-
 def fault_plan(topo: Topology, seed: int, faults_file: Path | None, *, delay: str | None,
                jitter: str | None, distribution: str | None, drop: str | None,
                burst: str | None, duplicate: str | None, reorder: bool) -> FaultPlan:
@@ -76,19 +68,3 @@ def duration(text: str, what: str = "--duration") -> float:
     if seconds <= 0:
         raise FaultSpecError(f"{what} must be positive, got {text!r}")
     return seconds
-
-
-def load_params(spec: str, n: int) -> LoadParams:
-    """'rospo' (the thesis's platform, 4 contacts) or 'random:SEED' (a random reasonable load)."""
-    if spec == "rospo":
-        if n != 4:
-            raise ValueError(f"--load rospo has 4 contact points but the topology has {n} agents; "
-                             "use --load random:SEED")
-        return LoadParams.rospo()
-    kind, _, seed = spec.partition(":")
-    if kind == "random":
-        try:
-            return LoadParams.random(int(seed or 0), n)
-        except ValueError:
-            pass
-    raise ValueError(f"--load must be 'rospo' or 'random:SEED', got {spec!r}")

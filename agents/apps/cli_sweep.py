@@ -54,7 +54,8 @@ def sweep(
         "--reorder", help="Let jittered messages overtake each other.")] = False,
     estimator: Annotated[str, typer.Option(
         "--estimator", help="Estimator variants, comma-separated: a preset (default, thesis) "
-        "optionally with parameter overrides, e.g. default,thesis,default:consensus_order=1.")]
+        "optionally with parameter overrides, e.g. default,thesis,default:consensus_order=1; "
+        "consensus=first-order or =pi is the choice of --consensus (centroid balancing off).")]
     = "default",
     seeds: Annotated[int, typer.Option(
         "--seeds", help="Runs per setting, with seeds 1..N (faults and velocity noise).")] = 3,
@@ -83,7 +84,8 @@ def sweep(
 ) -> None:
     """Run a grid of network fault settings × seeds offline (one replay per cell, in parallel),
     then plot error against loss rate and delay and write a README with the tolerated values."""
-    from agents.apps.sweep import CsvInput, SimulatedInput, SweepError, SweepSpec, run_sweep
+    from agents.apps.sweep import run_sweep
+    from agents.runtime.sweep_grid import CsvInput, SimulatedInput, SweepError, SweepSpec
 
     if seeds < 1:
         raise SweepError(f"--seeds must be at least 1, got {seeds}")

@@ -11,13 +11,16 @@ SOURCE is one of
 - a run summary (``summary.json``, DESIGN.md "Run summary"): the final estimates and errors per
   agent (table and bar chart) and the link statistics;
 - a sweep directory (``sweep.json`` + ``runs.csv``): the sweep's plots and page again
-  (:func:`agents.apps.sweep.render_sweep`), the page named ``report.md``.
+  (:func:`agents.apps.sweep_page.render_sweep`), the page named ``report.md``.
 
 Errors are those of :mod:`agents.runtime.scoring`: absolute for ω, ẑ_i, ẑ_C, v_C, relative for J and m,
-each estimate against the truth of the same tick. Time series are thinned to at most
-:data:`MAX_POINTS` evenly spaced samples per line (the last one kept) so plotting a long run
-stays fast; phase timelines use every sample. Recorded messages are validated with the codec's
-schemas; one that does not fit is left out and counted per reason (listed in the report).
+each estimate against the truth of the same tick, drawn against the noisy-sensor targets of
+:mod:`agents.runtime.targets`. Time series are thinned to at most :data:`MAX_POINTS` evenly spaced
+samples per line (the last one kept) so plotting a long run stays fast; phase timelines use every
+sample. Recorded messages are validated with the codec's schemas; one that does not fit is left
+out and counted per reason (listed in the report). Truth and estimates are decoded as a live run
+decodes them (:func:`agents.formats.run_state.truth_from_wire`,
+:func:`agents.formats.wire.estimate_from_wire`).
 """
 
 from __future__ import annotations
@@ -36,11 +39,14 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from agents.apps.console import UNITS
-from agents.apps.sweep import LABELS, TARGETS, load_sweep, render_sweep
-from agents.estimator.messages import Estimate
+from agents.apps.sweep_page import render_sweep
 from agents.formats.recording import CONFIG_METADATA, SUMMARY_METADATA, read_metadata, read_recording
+from agents.formats.run_state import truth_from_wire
 from agents.formats.summary import estimate_dict
+from agents.formats.sweep_store import load_sweep
+from agents.formats.wire import estimate_from_wire
 from agents.runtime.scoring import QUANTITIES, estimate_errors
+from agents.runtime.targets import LABELS, NOISY_TARGETS
 from hardware.sim.load import Truth
 from transport import codec
 
@@ -64,11 +70,12 @@ class ReportError(ValueError):
 
 @dataclass
 class RecordedRun:
-    """The messages of a recording the report uses, per kind, in recording order."""
+    """The messages of a recording the report uses, per kind, in recording order; the truth
+    decoded, by tick."""
 
     config: dict[str, Any]
     summary: dict[str, Any] | None
-    truth: dict[int, dict[str, Any]] = field(default_factory=dict)  # by tick k
+    truth: dict[int, Truth] = field(default_factory=dict)  # by tick k
     estimates: dict[int, list[dict[str, Any]]] = field(default_factory=dict)  # by agent
     meas: dict[int, list[dict[str, Any]]] = field(default_factory=dict)
     status: list[dict[str, Any]] = field(default_factory=list)
@@ -115,37 +122,11 @@ def read_run(path: Path) -> RecordedRun:
         elif kind == "meas":
             run.meas.setdefault(int(m["meas"]), []).append(msg)
         elif kind == "truth":
-            run.truth.setdefault(msg["k"], msg)
+            if msg["k"] not in run.truth:
+                run.truth[msg["k"]] = truth_from_wire(msg)
         else:
             run.status.append(msg)
     return run
-
-
-def truth_of(msg: Mapping[str, Any]) -> Truth:
-    """A truth message as a Truth; z_i and z_C from the contacts when the message lacks them
-    (z_i = p_i - p_G, z_C = p_G - p_C, p_G the contacts' centroid)."""
-    contacts = tuple((c[0], c[1]) for c in msg["contacts"])
-    z, z_c = msg.get("z"), msg.get("z_c")
-    if (z is None or z_c is None) and contacts:
-        gx = sum(c[0] for c in contacts) / len(contacts)
-        gy = sum(c[1] for c in contacts) / len(contacts)
-        z = [(c[0] - gx, c[1] - gy) for c in contacts] if z is None else z
-        z_c = (gx - msg["p_c"][0], gy - msg["p_c"][1]) if z_c is None else z_c
-    return Truth(t=msg["t"], p_c=tuple(msg["p_c"]), theta=msg["theta"], v_c=tuple(msg["v_c"]),
-                 omega=msg["omega"], contacts=contacts, contact_velocities=(),
-                 z=tuple((v[0], v[1]) for v in z or ()),
-                 z_c=(z_c[0], z_c[1]) if z_c is not None else (math.nan, math.nan),
-                 m=msg["m"], J=msg["J"])
-
-
-def estimate_of(agent: int, msg: Mapping[str, Any]) -> Estimate:
-    def vec(v: Sequence[float] | None) -> tuple[float, float] | None:
-        return None if v is None else (v[0], v[1])
-
-    return Estimate(agent=agent, k=msg["k"], t=msg["t"], omega=msg["omega"], z=vec(msg["z"]),
-                    z_c=vec(msg["z_c"]), J=msg["J"], m=msg["m"], v_c=vec(msg["v_c"]),
-                    f_mean=vec(msg["f_mean"]), eta=msg["eta"],
-                    d={int(j): d for j, d in (msg["d"] or {}).items()}, phase=msg["phase"])
 
 
 def thin(items: Sequence[Any], max_points: int = MAX_POINTS) -> list[Any]:
@@ -159,9 +140,9 @@ def thin(items: Sequence[Any], max_points: int = MAX_POINTS) -> list[Any]:
 def _errors(run: RecordedRun, agent: int, index: int, msg: Mapping[str, Any]
             ) -> dict[str, float | None] | None:
     truth = run.truth.get(msg["k"])
-    if truth is None or index >= len(truth.get("z") or truth["contacts"]):
+    if truth is None or index >= len(truth.z):
         return None
-    return estimate_errors(estimate_of(agent, msg), truth_of(truth), index)
+    return estimate_errors(estimate_from_wire(agent, msg), truth, index)
 
 
 # --- plotting ------------------------------------------------------------------------------------
@@ -202,12 +183,11 @@ def _finish(ax: Any, ylabel: str, log_y: bool = False) -> None:
         ax.set_yscale("log")
 
 
-def _plot_estimates(run: RecordedRun, agents: list[int], truths: list[dict[str, Any]],
+def _plot_estimates(run: RecordedRun, agents: list[int], truths: list[Truth],
                     out_dir: Path) -> list[tuple[str, Path]]:
     """One figure per quantity: every agent's estimate (solid), the truth (dashed)."""
     out = []
-    tt = [m["t"] for m in truths]
-    parsed = [truth_of(m) for m in truths]
+    tt = [tr.t for tr in truths]
     for q in QUANTITIES:
         comps = (0, 1) if q in VECTORS else (None,)
         fig = _figure(10, 3.2 * len(comps))
@@ -218,12 +198,12 @@ def _plot_estimates(run: RecordedRun, agents: list[int], truths: list[dict[str, 
                 t = [m["t"] for m in msgs]
                 y = [_nan(m[q]) if c is None else _component(m[q], c) for m in msgs]
                 ax.plot(t, y, color=_colour(pos), linewidth=1, label=f"agent {a}")
-                if q == "z" and parsed:
+                if q == "z" and truths:
                     ax.plot(tt, [tr.z[pos][c] if pos < len(tr.z) else math.nan
-                                 for tr in parsed], color=_colour(pos), linestyle="--",
+                                 for tr in truths], color=_colour(pos), linestyle="--",
                             linewidth=1)
-            if q != "z" and parsed:
-                ys = [getattr(tr, q) if c is None else getattr(tr, q)[c] for tr in parsed]
+            if q != "z" and truths:
+                ys = [getattr(tr, q) if c is None else getattr(tr, q)[c] for tr in truths]
                 ax.plot(tt, ys, color="black", linestyle="--", linewidth=1, label="truth")
             axis = "" if c is None else f" {'xy'[c]}"
             unit = "kg·m²" if q == "J" else "kg" if q == "m" else UNITS[q]
@@ -247,7 +227,7 @@ def _plot_errors(run: RecordedRun, agents: list[int], out_dir: Path) -> tuple[st
             pts = [(t, e[q]) for t, e in series[a] if e[q] is not None and e[q] > 0]
             ax.plot([t for t, _ in pts], [v for _, v in pts], color=_colour(pos),
                     linewidth=1, label=f"agent {a}")
-        ax.axhline(TARGETS[q], color="grey", linestyle="--", linewidth=1, label="target")
+        ax.axhline(NOISY_TARGETS[q], color="grey", linestyle="--", linewidth=1, label="target")
         _finish(ax, f"{LABELS[q]} error ({UNITS[q]})", log_y=True)
     for ax in axes[-2:]:
         ax.set_xlabel("t (s)")
@@ -453,7 +433,7 @@ def _plot_final_errors(finals: Mapping[str, tuple[dict, dict | None]], out_dir: 
         vals = [_num((finals[a][1] or {}).get(q)) for a in agents]
         ax.bar(range(len(agents)), [v if v > 0 else math.nan for v in vals],
                color=[_colour(i) for i in range(len(agents))])
-        ax.axhline(TARGETS[q], color="grey", linestyle="--", linewidth=1, label="target")
+        ax.axhline(NOISY_TARGETS[q], color="grey", linestyle="--", linewidth=1, label="target")
         ax.set_xticks(range(len(agents)), agents)
         ax.set_xlabel("agent")
         _finish(ax, f"{LABELS[q]} error ({UNITS[q]})",
@@ -670,7 +650,8 @@ def _recording_report(source: Path, out_dir: Path) -> Path:
         if msgs:
             last = _final_estimate(msgs)
             last_t = last["t"] if last_t is None else max(last_t, last["t"])
-            finals[str(a)] = (estimate_dict(estimate_of(a, last)), _errors(run, a, pos, last))
+            finals[str(a)] = (estimate_dict(estimate_from_wire(a, last)),
+                              _errors(run, a, pos, last))
     notes = [f"{n} recorded message(s) left out: {reason}"
              for reason, n in run.rejects.counts.items()]
     if not run.truth:

@@ -2,7 +2,9 @@
 
 A case is a topology, a load ("rospo" or a `LoadParams.random` seed) and a contact-velocity noise;
 its result is the worst agent's error per quantity over the final window — the maximum without
-noise, the RMS with it (the foundation issue's definition).
+noise, the RMS with it (the foundation issue's definition) — to be held against the targets of
+agents.runtime.targets (re-exported here for tests/test_estimator_accuracy.py and
+tests/test_delay_tolerance.py, which import them from this module).
 """
 
 from __future__ import annotations
@@ -11,12 +13,11 @@ from agents.estimator import preset as get_preset
 from agents.runtime.replay import replay
 from agents.runtime.scoring import worst
 from agents.runtime.simulate import simulate_load
+from agents.runtime.targets import NOISE_FREE_TARGETS as NOISE_FREE_TARGETS
+from agents.runtime.targets import NOISY_TARGETS as NOISY_TARGETS
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport.faults import FaultPlan
-
-NOISE_FREE_TARGETS = {"omega": 1e-3, "z": 2e-3, "z_c": 5e-3, "J": 0.01, "m": 0.01, "v_c": 5e-3}
-NOISY_TARGETS = {"omega": 8e-3, "z": 5e-3, "z_c": 0.015, "J": 0.05, "m": 0.05, "v_c": 0.02}
 
 # (topology, load, noise σ m/s): 1.4-9.2 kg, |z_C| up to 19 cm, 3-8 agents.
 CASES: list[tuple[str, str | int, float]] = [
