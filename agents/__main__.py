@@ -1,5 +1,15 @@
-"""`python -m agents …`: the same as the `agents` command (how the supervisor starts its children)."""
+"""`python -m agents …` and the `agents` command (how the supervisor starts its children too).
 
-from agents.apps.cli import main
+The CLI is imported only when it runs: a sweep's worker processes, started by spawning this
+interpreter again, then do not load typer and rich.
+"""
 
-main()
+
+def main() -> None:
+    from agents.apps.cli import main as cli_main
+
+    cli_main()
+
+
+if __name__ == "__main__":
+    main()

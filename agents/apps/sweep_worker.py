@@ -16,7 +16,7 @@ from functools import lru_cache
 from typing import Any
 
 from agents.formats.csvfiles import read_measurement_ticks, read_truth
-from agents.formats.summary import agent_entry
+from agents.formats.summary import offline_summary
 from agents.runtime.load_choice import load_params
 from agents.runtime.simulate import simulate_load
 from agents.runtime.sweep_cell import CellOutcome, CellRun, CellTask, error_text, run_cell
@@ -61,17 +61,12 @@ def cell_summary(task: CellTask, run: CellRun) -> dict[str, Any]:
     convergence times and a ``sweep`` entry naming the cell."""
     cell, result, topo = task.cell, run.replay, run.topology
     windows = result.windows or {}
-    agents_out = {
-        str(i): agent_entry(e, windows[i].last, rms=windows[i].rms(),
-                            convergence_s=run.convergence[i])
-        for i, e in result.final.items()}
-    return {
-        "config": {"topology": topo.name, "graph": topo.to_dict(), "rate_hz": task.rate_hz,
-                   "seed": cell.seed, "faults": run.plan.to_dict(),
-                   "rig": "sim" if isinstance(task.input, SimulatedInput) else "replay",
-                   "estimator": cell.estimator, "input": task.input_text,
-                   "window_s": task.window_s, "targets": dict(task.targets)},
-        "ticks": result.ticks, "agents": agents_out,
-        "links": {k: s.to_dict() for k, s in result.links.items()},
-        "stops": [{"t": result.duration_s, "process": "sweep", "reason": "end of input"}],
-        "sweep": {"cell_id": task.cell_id, "settings": cell.settings()}}
+    summary = offline_summary(result, {
+        "topology": topo.name, "graph": topo.to_dict(), "rate_hz": task.rate_hz,
+        "seed": cell.seed, "faults": run.plan.to_dict(),
+        "rig": "sim" if isinstance(task.input, SimulatedInput) else "replay",
+        "estimator": cell.estimator, "input": task.input_text, "window_s": task.window_s,
+        "targets": dict(task.targets)}, "sweep",
+        extra=lambda i: {"rms": windows[i].rms(), "convergence_s": run.convergence[i]})
+    summary["sweep"] = {"cell_id": task.cell_id, "settings": cell.settings()}
+    return summary

@@ -1,0 +1,164 @@
+"""CPU of the live system against a bare messaging skeleton, in one run.
+
+    python benchmarks/live_cpu.py [--duration 20] [--batches 1,4,8]
+
+The skeleton is line4 with no estimator: a Zenoh router, a rig process that publishes one
+msgpack measurement per agent per tick at 500 Hz, and four processes that each take their
+measurement and their neighbours' shares and publish one share per tick — what a
+one-message-per-tick design costs before any estimation. Then `agents up --topology line4` for
+each batch size (its summary has every process's CPU). Prints the cores each used (CPU seconds
+over wall seconds, all processes together) and the ratio to the skeleton. The issue's bound:
+line4 at most half of the skeleton.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from transport.session import free_tcp_port
+
+RATE_HZ = 500.0
+LINE4 = {1: (2,), 2: (1, 3), 3: (2, 4), 4: (3,)}
+
+
+def _session(endpoint: str, mode: str) -> Any:
+    import zenoh
+
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    key = "listen/endpoints" if mode == "router" else "connect/endpoints"
+    config.insert_json5(key, json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
+def role_router(endpoint: str, duration: float) -> None:
+    with _session(endpoint, "router"):
+        time.sleep(duration)
+
+
+def role_rig(endpoint: str, duration: float) -> None:
+    import msgpack
+
+    with _session(endpoint, "peer") as s:
+        pubs = {a: s.declare_publisher(f"skel/rig/meas/{a}") for a in LINE4}
+        time.sleep(1.0)
+        period, t0, k = 1.0 / RATE_HZ, time.monotonic() + 0.1, 0
+        while k * period < duration:
+            wait = t0 + k * period - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            for pub in pubs.values():
+                pub.put(msgpack.packb({"v": 1, "k": k, "t": k * period, "f": [0.1, 0.2],
+                                       "vel": [0.01, 0.02], "tau": 0.0, "wall": time.time()}))
+            k += 1
+
+
+def role_agent(endpoint: str, duration: float, agent: int) -> None:
+    import queue
+
+    import msgpack
+    import zenoh
+
+    with _session(endpoint, "peer") as s:
+        pub = s.declare_publisher(f"skel/agent/{agent}/share")
+        rings = [s.declare_subscriber(f"skel/agent/{j}/share", zenoh.handlers.RingChannel(64))
+                 for j in LINE4[agent]]
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        _meas = s.declare_subscriber(f"skel/rig/meas/{agent}",
+                                     lambda sample: inbox.put(sample.payload.to_bytes()))
+        end = time.monotonic() + duration + 2.0
+        while time.monotonic() < end:
+            try:
+                meas = msgpack.unpackb(inbox.get(timeout=0.1))
+            except queue.Empty:
+                continue
+            shares = []
+            for ring in rings:
+                sample = ring.try_recv()
+                while sample is not None:
+                    shares.append(msgpack.unpackb(sample.payload.to_bytes()))
+                    sample = ring.try_recv()
+            pub.put(msgpack.packb({"v": 1, "k": meas["k"], "t": meas["t"], "vel": meas["vel"],
+                                   "deg": len(LINE4[agent]), "zij": {}, "z": None, "xf": None,
+                                   "xeta": None, "omega": None}))
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU of a live process (s)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def skeleton(duration: float) -> float:
+    """Cores used by the skeleton's processes over its ticking time."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    me = [sys.executable, __file__, "--endpoint", endpoint, "--duration", str(duration)]
+    procs = [subprocess.Popen([*me, "--role", "router"])]
+    time.sleep(0.5)
+    procs += [subprocess.Popen([*me, "--role", "agent", "--agent", str(a)]) for a in LINE4]
+    procs.append(subprocess.Popen([*me, "--role", "rig"]))
+    time.sleep(1.1)  # the rig starts ticking after 1 s
+    start = [cpu_s(p.pid) for p in procs]
+    time.sleep(duration * 0.8)
+    used = sum(cpu_s(p.pid) - c for p, c in zip(procs, start, strict=True))
+    for p in procs:
+        p.kill()
+        p.wait()
+    return used / (duration * 0.8)
+
+
+def agents_up(duration: float, batch: int) -> tuple[float, dict]:
+    """Cores used by every process of `agents up` line4 (from its summary), and the summary."""
+    with tempfile.TemporaryDirectory() as d:
+        summary = Path(d) / "run.json"
+        subprocess.run([sys.executable, "-m", "agents", "up", "--topology", "line4",
+                        "--duration", f"{duration}s", "--batch", str(batch), "--summary",
+                        str(summary), "--namespace", f"cpu{batch}", "--listen",
+                        f"tcp/127.0.0.1:{free_tcp_port()}"], check=True, capture_output=True)
+        s = json.loads(summary.read_text())
+    total = s["supervisor_cpu_s"] + s["rig"]["cpu_s"] + sum(
+        a["cpu_s"] for a in s["agents"].values())
+    return total / duration, s  # start-up CPU included: a slight overestimate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--batches", default="1,4,8")
+    ap.add_argument("--role", help=argparse.SUPPRESS)
+    ap.add_argument("--endpoint", help=argparse.SUPPRESS)
+    ap.add_argument("--agent", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.role == "router":
+        return role_router(args.endpoint, args.duration + 5.0)
+    if args.role == "rig":
+        return role_rig(args.endpoint, args.duration)
+    if args.role == "agent":
+        return role_agent(args.endpoint, args.duration, args.agent)
+    skel = skeleton(args.duration)
+    print(f"skeleton (one message per agent per tick, no estimator): {skel:.2f} cores",
+          flush=True)
+    for batch in (int(b) for b in args.batches.split(",")):
+        cores, s = agents_up(args.duration, batch)
+        lat = [a["latency_ms"]["p99"] for a in s["agents"].values()]
+        late = [round(100 * a["late_ticks"] / max(1, a.get("ticks") or 1)) for a in
+                s["agents"].values()]
+        print(f"agents up line4 --batch {batch}: {cores:.2f} cores, {cores / skel:.2f} of the "
+              f"skeleton; supervisor {s['supervisor_cpu_s'] / args.duration:.2f}, rig "
+              f"{s['rig']['cpu_s'] / args.duration:.2f}, agents "
+              + " ".join(f"{a['cpu_s'] / args.duration:.2f}" for a in s["agents"].values())
+              + f"; p99 latency {max(v for v in lat if v is not None):.1f} ms; late % {late}",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
