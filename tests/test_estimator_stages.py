@@ -5,21 +5,27 @@ from __future__ import annotations
 import functools
 import math
 import random
+from dataclasses import replace
 
 import pytest
 
 from agents.estimator import DEFAULT, THESIS
 from agents.estimator.centroid import centroid_step
-from agents.estimator.consensus import CascadedConsensus, dynamic_consensus_step
+from agents.estimator.consensus import CascadedConsensus, DynamicConsensus, new_consensus
 from agents.estimator.edge import EdgeEstimator
 from agents.estimator.mass import DifferencedMassRegression, FilteredMassRegression
 from agents.estimator.observer import KalmanCoMObserver, ThesisCoMObserver
 from agents.estimator.omega import RateTracker
-from agents.estimator.planar import perp, rotate
+from agents.estimator.planar import rotate
 from agents.estimator.velocity import com_velocity
 from topologies import load_topology, metropolis_weight
 
 TS = 0.002
+
+
+def perp(v: tuple[float, float]) -> tuple[float, float]:
+    """`Q v` with `Q = [[0, -1], [1, 0]]`: rotation by +90° (`v⊥`)."""
+    return (-v[1], v[0])
 
 
 def rotating_edge(z0: tuple[float, float], omega_of_t, t: float) -> tuple:
@@ -151,27 +157,28 @@ def test_stage_6_rate_tracker_reduces_white_noise() -> None:
     assert rms < 0.02 / 3
 
 
-def consensus_run(order: int, ticks: int, topo_name: str = "line4") -> tuple:
+def consensus_run(order: int, ticks: int, topo_name: str = "line4",
+                  new=CascadedConsensus) -> tuple:
     """Stage 7: agents track the average of inputs r_i(t) that rotate (like torque-producing
-    forces do) plus a common drift."""
+    forces do) plus a common drift, on an ideal network (every state one tick old)."""
     topo = load_topology(topo_name)
     phase = {a: 2 * math.pi * i / topo.n for i, a in enumerate(topo.agents)}
 
-    def r(a: int, t: float) -> tuple[float, float]:
-        return (math.cos(t + phase[a]) + 0.2 * t, math.sin(t + phase[a]) - 0.1 * t)
+    def r(a: int, t: float) -> tuple[float, float, float]:
+        return (math.cos(t + phase[a]) + 0.2 * t, math.sin(t + phase[a]) - 0.1 * t, 0.3 * t)
 
-    cons = {a: CascadedConsensus(order, r(a, 0.0)) for a in topo.agents}
+    cons = {a: new(order, r(a, 0.0)) for a in topo.agents}
     worst = 0.0
     invariant = 0.0
     for k in range(1, ticks):
         t = k * TS
-        states = {a: tuple(c.x) for a, c in cons.items()}
+        states = {a: c.states() for a, c in cons.items()}
+        fluxes = {a: c.shared_flux(topo.neighbours(a), k - 1) for a, c in cons.items()}
         for a in topo.agents:
-            w = [(metropolis_weight(topo.degree(a), topo.degree(b)), states[b])
-                 for b in topo.neighbours(a)]
-            cons[a].step(r(a, t), w)
-        mean = (sum(r(a, t)[0] for a in topo.agents) / topo.n,
-                sum(r(a, t)[1] for a in topo.agents) / topo.n)
+            w = [(b, metropolis_weight(topo.degree(a), topo.degree(b)), states[b],
+                  fluxes[b].get(a), k - 1) for b in topo.neighbours(a)]
+            cons[a].step(k, r(a, t), w)
+        mean = tuple(sum(r(a, t)[c] for a in topo.agents) / topo.n for c in range(3))
         for s in range(order):
             total = sum(c.x[s][0] for c in cons.values()) / topo.n
             invariant = max(invariant, abs(total - mean[0]))
@@ -189,8 +196,26 @@ def test_stage_7_consensus_tracks_a_changing_average_and_keeps_its_invariant() -
 
 
 def test_first_order_consensus_step_is_zhu_martinez() -> None:
-    x = dynamic_consensus_step((1.0,), (2.0,), (2.5,), [(0.25, (3.0,)), (0.5, (1.0,))])
-    assert x == pytest.approx((1.0 + 0.25 * 2.0 + 0.5 * 0.0 + 0.5,))
+    """x_i(t+1) = x_i(t) + Σ_j W_ij (x_j(t) - x_i(t)) + r_i(t+1) - r_i(t), any dimension."""
+    cons = CascadedConsensus(1, (2.0,))  # r_i(t) = 2
+    cons.x = [(1.0,)]  # x_i(t) = 1
+    cons.step(1, (2.5,), [(2, 0.25, ((3.0,),), None, 0), (3, 0.5, ((1.0,),), None, 0)])
+    assert cons.value == pytest.approx((1.0 + 0.25 * 2.0 + 0.5 * 0.0 + 0.5,))
+
+
+def test_consensus_variants_share_one_interface() -> None:
+    """Every `consensus` choice is a DynamicConsensus the agent steps the same way; on an ideal
+    network "balanced" is exactly "first-order", and "pi" tracks the same average."""
+    runs = {}
+    for kind in ("first-order", "balanced", "pi"):
+        cfg = replace(DEFAULT, team="consensus", consensus=kind, consensus_order=2)
+
+        def new(order: int, r0: tuple, cfg=cfg) -> DynamicConsensus:
+            return new_consensus(cfg, r0)
+        assert isinstance(new(2, (0.0, 0.0, 0.0)), DynamicConsensus)
+        runs[kind] = consensus_run(2, 3000, new=new)
+    assert runs["balanced"] == runs["first-order"]
+    assert runs["first-order"][0] < 0.002 and runs["pi"][0] < 0.02
 
 
 def true_system(x, u, dt):
@@ -239,8 +264,8 @@ def test_stage_9_kalman_observer_recovers_z_c_and_inertia() -> None:
     J, zc = 0.6, (-0.17, 0.05)
     x = [zc[0] / J, zc[1] / J, 0.8, 1.0 / J]  # ξ = (z_C/J, ω, 1/J)
     state = [zc[0], zc[1], 0.8, 1.0 / J]
-    obs = KalmanCoMObserver(omega0=0.8, j_init=1.0, meas_std=0.01, omega_q=1e-6,
-                            param_memory_s=0.0, friction=False)
+    # 10 ms blocks: the state is of the last block's end, compared with the truth of now.
+    obs = KalmanCoMObserver(omega0=0.8, j_init=1.0, meas_std=0.01, omega_q=1e-6, period_s=0.01)
     for k in range(int(20 / TS)):
         u = (2 * math.sin(0.8 * k * TS), 2 * math.cos(1.3 * k * TS), 0.3 * math.sin(0.45 * k * TS))
         obs.step(state[2], state[2], u, TS)
@@ -272,11 +297,11 @@ def mass_data(m: float, noise: float, seconds: float, seed: int = 0):
 
 
 def test_stage_11_filtered_mass_is_exact_and_unbiased_under_noise() -> None:
-    exact = FilteredMassRegression(tau_s=1.0, friction="none", memory_s=0.0)
+    exact = FilteredMassRegression(tau_s=1.0, friction="none", period_s=DEFAULT.mass_period_s)
     for v, f in mass_data(5.35, 0.0, 20.0):
         exact.update(v, f, TS)
     assert exact.mass == pytest.approx(5.35, rel=1e-9)
-    noisy = FilteredMassRegression(tau_s=1.0, friction="none", memory_s=0.0)
+    noisy = FilteredMassRegression(tau_s=1.0, friction="none", period_s=DEFAULT.mass_period_s)
     for v, f in mass_data(5.35, 0.01, 40.0, seed=4):
         noisy.update(v, f, TS)
     assert noisy.mass == pytest.approx(5.35, rel=0.01)
@@ -292,7 +317,8 @@ def test_stage_11_thesis_differenced_regression_is_exact_without_noise() -> None
 
 def test_stage_11_viscous_friction_is_identified() -> None:
     m, beta = 4.0, -0.8
-    reg = FilteredMassRegression(tau_s=1.0, friction="viscous", memory_s=0.0)
+    reg = FilteredMassRegression(tau_s=1.0, friction="viscous",
+                                 period_s=DEFAULT.mass_period_s)
     v = [0.0, 0.0]
     for k in range(int(30 / TS)):
         t = k * TS

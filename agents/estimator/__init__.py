@@ -1,4 +1,4 @@
-"""The decentralized load estimator (ALGORITHM.md, 11 stages): pure, transport-free."""
+"""The decentralized load estimator (docs/algorithm.md, 11 stages): pure, transport-free."""
 
 from agents.estimator.agent import AgentEstimator
 from agents.estimator.config import DEFAULT, PRESETS, THESIS, EstimatorConfig, preset

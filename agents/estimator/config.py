@@ -2,8 +2,11 @@
 
 `default` is tuned for accuracy (see README, "What buys the accuracy"); `thesis` reproduces the
 choices of the thesis (differenced mass regression, RLS on direction increments, complementary-filter
-sign tracking, fixed observer gains, no rotation compensation) — except its z_C recovery error, which
-stays fixed (ALGORITHM.md, stage 9).
+sign tracking, fixed observer gains, no rotation compensation, the consensus iterations) — except its
+z_C recovery error, which stays fixed (docs/algorithm.md, stage 9).
+
+Every field is used by a preset or a command-line choice, except the two experiments kept for
+comparison, grouped at the end of the docstring ("Experimental").
 """
 
 from __future__ import annotations
@@ -51,15 +54,6 @@ class EstimatorConfig:
       rotation_compensation  rotate neighbours' centroid states and edge vectors to the current tick
                          with the rigid-body rotation ω̂·Δt. Without it the estimate lags the rotating
                          geometry by a few ticks (mm at 1 rad/s, much more on sparse graphs).
-      centroid_leak      per-tick shrink of the centroid state, bounding the drift of Σ ẑ_i that
-                         rotation by slightly different ω̂_i introduces; biases ẑ_i by about
-                         leak/(1 - λ₂(W)) relative. 0 disables.
-      centroid_anchor    weight ε per tick of an absolute ẑ_i = -Q (v_i - v̂_G)/ω̂ (rigid body; v̂_G from
-                         the consensus, which then also averages the contact velocities), blended
-                         into the centroid state. Lost or late messages break the iteration's
-                         Σ ẑ_i = 0 and the common mode drifts; the anchor pulls it back with time
-                         constant Ts/ε at the cost of ~σ_v/ω·√(ε/2) of noise. 0 = the thesis's
-                         centroid alone. Only as robust as v̂_G: use with consensus "pi".
       centroid_balance   share each edge's cumulative centroid flux and repair the mismatch between
                          its two ends (centroid.py), keeping Σ ẑ_i = 0 under lost and late messages
                          as "balanced" consensus does for stages 7-8. No effect on an ideal network.
@@ -79,24 +73,18 @@ class EstimatorConfig:
       obs_meas_std       "kalman": assumed noise of the per-edge ω measurement (rad/s). Larger: slower,
                          smoother.
       obs_omega_q        "kalman": process noise on ω̇ ((rad/s²)²/Hz), covers input errors.
-      obs_param_memory_s "kalman": parameters (z_C/J, 1/J) are allowed to drift on this time scale
-                         (random-walk process noise); 0 = constant (fastest noise averaging).
       obs_period_s       "kalman": block length of the filter (inputs and ω measurements averaged
-                         over it); the estimates move on a scale of seconds.
+                         over it; 40 ms); the estimates move on a scale of seconds.
       j_init             initial guess of J (kg·m²), only sets where ξ̂4 starts.
       observer_min_s     observer run time before z_C and J are reported.
       observer_report_std  "kalman": and not before the filter's relative std of Ĵ is below this
                          (stage 10 and 11 start then, so they do not learn from a wrong ẑ_C).
-      rot_friction       add an unknown viscous rotational friction b/J to the model (ω̇ -= (b/J) ω).
 
     Stage 11: mass (`mass_method`)
       "filtered"  (default) m (v_C(k+1) - v_C(k)) = Ts f̃(k) passed through the same low-pass filter
                   (time constant mass_filter_tau_s) on both sides, then least squares for 1/m with
                   the noise on the velocity side only: nothing is differentiated.
       "differenced"  the thesis's v_C(t) = θ1 v_C(t-1) + θ2 f_mean(t-1), RLS (eqs. 5.16-5.17).
-      mass_friction  "none" | "viscous" | "coulomb": extra unknowns β_v/m and K/m of
-                     m v̇_C = f̃ + β_v v_C - K sign(v_C) (ALGORITHM.md, friction).
-      mass_memory_s  exponential forgetting of the mass regression (0 = none).
       mass_period_s  block length of the regression (sums over a block are exact).
       mass_min_s     regression time before m is reported.
 
@@ -123,14 +111,20 @@ class EstimatorConfig:
                      edge's cumulative flux is shared and half the mismatch between its two
                      ends is removed at each end (consensus.py). Identical to "first-order" on an
                      ideal network.
-      "pi"           Freeman et al.'s proportional-integral estimator with input feed-forward
-                     (consensus.py): a lost message leaves a transient instead of a permanent
-                     offset; slower to settle disagreements. For experiments under loss.
-      pi_anchor, pi_gain_p, pi_gain_i  its ρ (per tick), κ_P and κ_I.
       consensus_order  stages in cascade (1 = the thesis). Each stage divides
                      the tracking error of a changing average by roughly (1 - λ₂(W))/(ω Ts), at the
                      price of one more value per message; 2 brings f̃ and η̃ from ~1 % to ~0.01 %
                      on line4.
+
+    Experimental: no preset uses these; each is one switch, off by default, kept for comparison
+    (the command line's `--consensus pi`; tests/test_estimator_stages.py for the friction terms)
+      consensus "pi" Freeman et al.'s proportional-integral estimator with input feed-forward, with
+                     its gains fixed (consensus.py): a lost message leaves a transient instead of
+                     a permanent offset; slower to settle disagreements. For experiments under
+                     loss, with team "consensus".
+      mass_friction  "none" (off) | "viscous" | "coulomb": with mass_method "filtered", the extra
+                     unknowns β_v/m and K/m of m v̇_C = f̃ + β_v v_C - K v_C/‖v_C‖ (docs/algorithm.md,
+                     friction).
     """
 
     ts: float = 0.002
@@ -151,8 +145,6 @@ class EstimatorConfig:
     complementary_kp: float = 5.0
 
     rotation_compensation: bool = True
-    centroid_leak: float = 0.0
-    centroid_anchor: float = 0.0
     centroid_balance: bool = True
     centroid_settle_s: float = 1.0
 
@@ -164,17 +156,13 @@ class EstimatorConfig:
     observer_k: float = 15.0
     obs_meas_std: float = 0.01
     obs_omega_q: float = 1e-5
-    obs_param_memory_s: float = 0.0
     obs_period_s: float = 0.04
     j_init: float = 1.0
     observer_min_s: float = 3.0
     observer_report_std: float = 0.02
-    rot_friction: bool = False
 
     mass_method: str = "filtered"
     mass_filter_tau_s: float = 1.0
-    mass_friction: str = "none"
-    mass_memory_s: float = 0.0
     mass_period_s: float = 0.02
     mass_min_s: float = 3.0
 
@@ -186,9 +174,8 @@ class EstimatorConfig:
 
     consensus: str = "balanced"
     consensus_order: int = 2
-    pi_anchor: float = 0.02
-    pi_gain_p: float = 1.0
-    pi_gain_i: float = 0.3
+
+    mass_friction: str = "none"
 
     def __post_init__(self) -> None:
         choices = {
@@ -235,7 +222,6 @@ THESIS = EstimatorConfig(
     omega_filter_hz=0.0,
     observer="thesis",
     mass_method="differenced",
-    mass_friction="viscous",
     team="consensus",
     consensus="first-order",
     consensus_order=1,

@@ -1,8 +1,8 @@
-"""Stages 7-8: dynamic average consensus (Zhu & Martínez 2010).
+"""Stages 7-8: dynamic average consensus (Zhu & Martínez 2010), with team "consensus".
 
 First order: `x_i(t+1) = x_i(t) + Σ_{j∈N_i} W_ij (x_j(t) - x_i(t)) + r_i(t+1) - r_i(t)`,
 `x_i(0) = r_i(0)`, tracks `mean_i r_i(t)`. The invariant `Σ x_i = Σ r_i` needs doubly stochastic W
-and every increment delivered: one-way loss makes it drift (ALGORITHM.md, stage 7).
+and every increment delivered: one-way loss makes it drift (docs/algorithm.md, stage 7).
 
 Tracking error. On a disagreement mode of W with eigenvalue λ, the state follows the input through
 `(1 - z⁻¹)/(1 - λ z⁻¹)`: the error is about the per-tick change of the disagreement divided by
@@ -10,42 +10,71 @@ Tracking error. On a disagreement mode of W with eigenvalue λ, the state follow
 ~1 % of f̃ on line4 at 1 rad/s — and it biases J. Cascading the estimator (Zhu & Martínez's
 higher-order scheme: stage s takes stage s-1's state as its input) keeps the mean exact (each
 stage's disagreement sums to zero) and multiplies the error by that same small factor per stage.
+
+Every variant (`EstimatorConfig.consensus`) is a `DynamicConsensus`: the agent creates it from
+r_i(0) (`new_consensus`), steps it once per tick with its neighbours' newest states, shares
+`states()` (and `shared_flux`), and reads `value`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+from agents.estimator.config import EstimatorConfig
 
-def dynamic_consensus_step(x: Sequence[float], r_prev: Sequence[float], r: Sequence[float],
-                           neighbours: Sequence[tuple[float, Sequence[float]]]) -> tuple[float, ...]:
-    """One step for a state of any dimension (N for forces, N·m for η).
-
-    x: x_i(t); r_prev, r: r_i(t), r_i(t+1); neighbours: (W_ij, x_j(t)).
-    """
-    out = [xc + rc - pc for xc, rc, pc in zip(x, r, r_prev)]
-    for w, xj in neighbours:
-        for c in range(len(out)):
-            out[c] += w * (xj[c] - x[c])
-    return tuple(out)
+NeighbourStates = tuple[int, float, Sequence[Sequence[float]], Sequence[float] | None, int]
+"""What agent i knows of neighbour j for one step: (j, W_ij, j's stage states, j's reported
+cumulative flux Φ_ji with the stages flattened or None, the tick of that report)."""
 
 
-class CascadedConsensus:
-    """`order` first-order dynamic consensus stages in cascade, for a state of dimension `dim`.
+class DynamicConsensus:
+    """The interface of the stages-7-8 variants: the state `x` (one tuple per stage, of the
+    input's dimension: (f_x N, f_y N, η N·m) for the estimator) tracks mean_i r_i."""
 
-    `states()` are what the neighbours need (one tuple per stage); `value` is the last stage's
-    estimate of mean_i r_i.
-    """
+    x: list[tuple[float, ...]]
+
+    def step(self, k: int, r: Sequence[float], neighbours: Sequence[NeighbourStates]) -> None:
+        """One iteration at tick k: r = r_i(k), and what is known of each neighbour."""
+        raise NotImplementedError
+
+    @property
+    def value(self) -> tuple[float, ...]:
+        """The estimate of mean_i r_i (the last stage's state)."""
+        return self.x[-1]
+
+    def states(self) -> tuple[tuple[float, ...], ...]:
+        """What the neighbours need of us (Share.consensus): every stage's state."""
+        return tuple(self.x)
+
+    def shared_flux(self, neighbours: Sequence[int], k: int) -> dict[int, tuple[float, ...]]:
+        """Cumulative flux Φ_ij per neighbour to share at tick k (Share.flux); none by default."""
+        return {}
+
+    def reset_edge(self, j: int) -> None:
+        """The edge to j was dropped or restored; nothing to forget by default."""
+
+
+def new_consensus(cfg: EstimatorConfig, r0: Sequence[float]) -> DynamicConsensus:
+    """The variant `cfg.consensus` with `cfg.consensus_order` stages, started at r_i(0) = r0."""
+    if cfg.consensus == "first-order":
+        return CascadedConsensus(cfg.consensus_order, r0)
+    if cfg.consensus == "balanced":
+        return BalancedCascade(cfg.consensus_order, r0)
+    return ProportionalIntegralConsensus(r0, order=cfg.consensus_order)
+
+
+class CascadedConsensus(DynamicConsensus):
+    """"first-order": `order` first-order dynamic consensus stages in cascade (the thesis: 1), for
+    a state of any dimension; `value` is the last stage's estimate of mean_i r_i."""
 
     def __init__(self, order: int, r0: Sequence[float]) -> None:
         self.order = order
         r = tuple(r0)
-        self.x: list[tuple[float, ...]] = [r] * order
+        self.x = [r] * order
         self._inputs_prev: list[tuple[float, ...]] = [r] * order
 
-    def step(self, r: Sequence[float],
-             neighbours: Sequence[tuple[float, Sequence[Sequence[float]]]]) -> None:
-        """r: r_i(t+1); neighbours: (W_ij, that neighbour's stage states)."""
+    def step(self, k: int, r: Sequence[float], neighbours: Sequence[NeighbourStates]) -> None:
+        """r: r_i(t+1); of each neighbour, W_ij and its stage states."""
         inp = tuple(r)
         xs, prevs = self.x, self._inputs_prev
         three = len(inp) == 3  # (f_x, f_y, η): the estimator's case, unrolled for speed
@@ -54,7 +83,7 @@ class CascadedConsensus:
             if three:
                 x0, x1, x2 = x
                 o0, o1, o2 = x0 + inp[0] - p[0], x1 + inp[1] - p[1], x2 + inp[2] - p[2]
-                for w, states in neighbours:
+                for _, w, states, _, _ in neighbours:
                     if len(states) > s:
                         y0, y1, y2 = states[s]
                         o0 += w * (y0 - x0)
@@ -63,22 +92,19 @@ class CascadedConsensus:
                 out: tuple[float, ...] = (o0, o1, o2)
             else:
                 acc = [a + b - c for a, b, c in zip(x, inp, p)]
-                for w, states in neighbours:
+                for _, w, states, _, _ in neighbours:
                     if len(states) > s:
                         acc = [o + w * (a - b) for o, a, b in zip(acc, states[s], x)]
                 out = tuple(acc)
             prevs[s] = inp
             inp = xs[s] = out
 
-    @property
-    def value(self) -> tuple[float, ...]:
-        return self.x[-1]
 
-
-class ProportionalIntegralConsensus:
-    """A loss-tolerant dynamic average consensus: Freeman, Yang & Lynch's proportional-integral
-    estimator (2006; the "PI" estimator of Kia et al.'s tutorial, IEEE CSM 2019) with the
-    first-order scheme's input feed-forward, followed by `order - 1` anchored first-order stages:
+class ProportionalIntegralConsensus(DynamicConsensus):
+    """"pi" (experimental: no preset uses it): a loss-tolerant dynamic average consensus,
+    Freeman, Yang & Lynch's proportional-integral estimator (2006; the "PI" estimator of Kia et
+    al.'s tutorial, IEEE CSM 2019) with the first-order scheme's input feed-forward, followed by
+    `order - 1` anchored first-order stages:
 
         x_i(t+1) = x_i + Δr_i + ρ (r_i - x_i) - κ_P Σ_j W_ij (x_i - x_j) + κ_I Σ_j W_ij (w_i - w_j)
         w_i(t+1) = w_i - κ_I Σ_j W_ij (x_i - x_j)
@@ -94,20 +120,20 @@ class ProportionalIntegralConsensus:
     first-order stages does, and are anchored to their input for the same robustness.
 
     States shared with neighbours, in order: (x, w, y_2, y_3, ...).
-    anchor ρ per tick (default 0.02: 0.1 s at 500 Hz), gain_p κ_P, gain_i κ_I.
+    anchor ρ per tick (0.02: 0.1 s at 500 Hz), gain_p κ_P, gain_i κ_I (no config knobs: this
+    variant is kept for comparison under loss, with the gains it was tried with).
     """
 
     def __init__(self, r0: Sequence[float], *, order: int = 1, anchor: float = 0.02,
                  gain_p: float = 1.0, gain_i: float = 0.3) -> None:
         r = tuple(r0)
-        self.x: list[tuple[float, ...]] = [r, tuple(0.0 for _ in r)] + [r] * (order - 1)
+        self.x = [r, tuple(0.0 for _ in r)] + [r] * (order - 1)
         self._prev: list[tuple[float, ...]] = [r] * order  # each stage's previous input
         self.anchor = anchor
         self.gain_p = gain_p
         self.gain_i = gain_i
 
-    def step(self, r: Sequence[float],
-             neighbours: Sequence[tuple[float, Sequence[Sequence[float]]]]) -> None:
+    def step(self, k: int, r: Sequence[float], neighbours: Sequence[NeighbourStates]) -> None:
         xs = self.x
         x, w = xs[0], xs[1]
         inp = tuple(r)
@@ -116,7 +142,7 @@ class ProportionalIntegralConsensus:
         prev = self._prev[0]
         nx = [x[c] + inp[c] - prev[c] + rho * (inp[c] - x[c]) for c in range(dim)]
         nw = list(w)
-        for weight, states in neighbours:
+        for _, weight, states, _, _ in neighbours:
             if len(states) < 2:
                 continue
             xj, wj = states[0], states[1]
@@ -130,7 +156,7 @@ class ProportionalIntegralConsensus:
         for s in range(2, len(xs)):
             y, p = xs[s], self._prev[s - 1]
             ny = [y[c] + inp[c] - p[c] + rho * (inp[c] - y[c]) for c in range(dim)]
-            for weight, states in neighbours:
+            for _, weight, states, _, _ in neighbours:
                 if len(states) > s:
                     yj = states[s]
                     for c in range(dim):
@@ -143,7 +169,7 @@ class ProportionalIntegralConsensus:
         return self.x[-1] if len(self.x) > 2 else self.x[0]
 
 
-class BalancedCascade:
+class BalancedCascade(DynamicConsensus):
     """`CascadedConsensus` made conservative under lost, late and reordered messages by
     balancing each edge's cumulative flux (a running-sum correction in the spirit of
     Hadjicostis et al.'s robust average consensus).
@@ -168,7 +194,7 @@ class BalancedCascade:
         self.gain = 1.0 - (1.0 - gain) ** period  # per correction, one every `period` ticks
         r = tuple(r0)
         self.dim = len(r)
-        self.x: list[tuple[float, ...]] = [r] * order
+        self.x = [r] * order
         self._inputs_prev: list[tuple[float, ...]] = [r] * order
         self._phi: dict[int, list[float]] = {}  # j -> Φ_ij, stages flattened
         self._hist: dict[int, dict[int, tuple[float, ...]]] = {}
@@ -181,16 +207,19 @@ class BalancedCascade:
         for table in (self._phi, self._hist, self._applied, self._base, self._used):
             table.pop(j, None)
 
-    def flux(self, j: int, k: int) -> tuple[float, ...] | None:
-        """Φ_ij, stages flattened, to share at tick k (on balancing ticks only)."""
+    def shared_flux(self, neighbours: Sequence[int], k: int) -> dict[int, tuple[float, ...]]:
+        """Φ_ij per neighbour j, stages flattened, to share at tick k (balancing ticks only)."""
+        out: dict[int, tuple[float, ...]] = {}
         if k % self.period:
-            return None
-        hist = self._hist.get(j)
-        return None if hist is None else hist.get(k)
+            return out
+        for j in neighbours:
+            hist = self._hist.get(j)
+            phi = None if hist is None else hist.get(k)
+            if phi is not None:
+                out[j] = phi
+        return out
 
-    def step(self, k: int, r: Sequence[float],
-             neighbours: Sequence[tuple[int, float, Sequence[Sequence[float]],
-                                        Sequence[float] | None, int]]) -> None:
+    def step(self, k: int, r: Sequence[float], neighbours: Sequence[NeighbourStates]) -> None:
         """r: r_i at tick k; neighbours: (j, W_ij, j's stage states, j's reported Φ_ji (stages
         flattened) or None, the tick of that report)."""
         dim, order = self.dim, self.order
@@ -269,7 +298,3 @@ class BalancedCascade:
                     hist = self._hist.setdefault(j, {})
                     hist[k] = tuple(phi)
                     hist.pop(k - self.HISTORY, None)
-
-    @property
-    def value(self) -> tuple[float, ...]:
-        return self.x[-1]

@@ -1,4 +1,4 @@
-"""Stage 3: the length |d_ij| of an edge from the turning of its direction (ALGORITHM.md, stage 3).
+"""Stage 3: the length |d_ij| of an edge from the turning of its direction (docs/algorithm.md, stage 3).
 
 Two estimators with the same duck-typed interface (`restart()`, `add(sample)`, `abs_d`, `ready`,
 `std_error`):

@@ -3,11 +3,11 @@
 * `FilteredMassRegression` (default). With forces held over each tick, the exact discrete relation
   is `m (v_C(k+1) - v_C(k)) = Ts f̃(k)`. Both sides pass through the same first-order low-pass
   filter (time constant `tau_s`), which commutes with the difference, so
-  `Δv_f(k) = (Ts/m) f̃_f(k)` still holds exactly while the velocity noise is attenuated (ALGORITHM.md
+  `Δv_f(k) = (Ts/m) f̃_f(k)` still holds exactly while the velocity noise is attenuated (docs/algorithm.md
   stage 11: "pass both sides through the same low-pass filter, then RLS"). Least squares for
   θ = (1/m [, β_v/m [, K/m]]) with the noise on the velocity side only, so the estimate is not biased
-  towards zero by the noise. Friction terms (ALGORITHM.md, friction):
-  `m v̇_C = f̃ + β_v v_C - K v_C/‖v_C‖` (viscous β_v ≤ 0, isotropic Coulomb K ≥ 0).
+  towards zero by the noise. Friction terms (experimental, `mass_friction`; docs/algorithm.md,
+  friction): `m v̇_C = f̃ + β_v v_C - K v_C/‖v_C‖` (viscous β_v ≤ 0, isotropic Coulomb K ≥ 0).
 * `DifferencedMassRegression` (preset "thesis", eqs. 5.16-5.17): `v_C(t) = θ1 v_C(t-1) +
   θ2 f_mean(t-1)`, RLS with S(0) = I, m = n Ts / θ2. Kept for comparison: under velocity noise the
   regressor v_C(t-1) is noisy and m comes out badly biased.
@@ -17,18 +17,45 @@ from __future__ import annotations
 
 import math
 
+from agents.estimator.config import EstimatorConfig
 from agents.estimator.planar import Vec2
 
 
-class FilteredMassRegression:
-    """The filtered regression, run on blocks of `period_s` (the sums over a block are exact:
-    Δv over the block = (1/m) ∫ f̃ dt), so its cost per tick is a few additions."""
+class MassRegression:
+    """The interface of both regressions: fed v̂_C and f̃ once per tick, `mass` (kg) once known;
+    `elapsed` is the time (s) the regression has run."""
 
-    def __init__(self, *, tau_s: float, friction: str, memory_s: float,
-                 period_s: float = 0.01) -> None:
+    elapsed: float
+
+    def update(self, v_c: Vec2, f_total: Vec2, dt: float) -> None:
+        """Feed v̂_C(k) (m/s) and f̃(k) (N); dt = t_k - t_(k-1) (s)."""
+        raise NotImplementedError
+
+    def restart_block(self) -> None:
+        """Forget what is open since the last exact sum (inputs unknown, e.g. a partition); the
+        differenced regression has nothing open."""
+
+    @property
+    def mass(self) -> float | None:
+        raise NotImplementedError
+
+
+def new_mass_regression(cfg: EstimatorConfig, n_agents: int) -> MassRegression:
+    """The regression `cfg.mass_method` for a team of n_agents."""
+    if cfg.mass_method == "filtered":
+        return FilteredMassRegression(tau_s=cfg.mass_filter_tau_s, friction=cfg.mass_friction,
+                                      period_s=cfg.mass_period_s)
+    return DifferencedMassRegression(n_agents=n_agents)
+
+
+class FilteredMassRegression(MassRegression):
+    """The filtered regression, run on blocks of `period_s` (`mass_period_s`, 20 ms; the sums over
+    a block are exact: Δv over the block = (1/m) ∫ f̃ dt), so its cost per tick is a few
+    additions. friction: "none", or (experimental) "viscous" | "coulomb"."""
+
+    def __init__(self, *, tau_s: float, friction: str, period_s: float) -> None:
         self.tau_s = tau_s
         self.p = {"none": 1, "viscous": 2, "coulomb": 3}[friction]
-        self.memory_s = memory_s
         self.period_s = period_s
         self._v_start: Vec2 | None = None
         self._v_prev: Vec2 = (0.0, 0.0)
@@ -45,7 +72,6 @@ class FilteredMassRegression:
         self.theta: list[float] | None = None
 
     def update(self, v_c: Vec2, f_total: Vec2, dt: float) -> None:
-        """Feed v̂_C(k) (m/s) and f̃(k) (N); dt = t_k - t_(k-1) (s)."""
         if self._v_start is None:
             self._v_start = self._v_prev = v_c
             self._f_prev = f_total
@@ -83,14 +109,6 @@ class FilteredMassRegression:
         T = self._block_t
         alpha = math.exp(-T / self.tau_s)
         N, b = self._N, self._b
-        if self.memory_s > 0:
-            forget = math.exp(-T / self.memory_s)
-            for row in N:
-                for j in range(self.p):
-                    row[j] *= forget
-            for j in range(self.p):
-                b[j] *= forget
-            self._aa *= forget
         v0 = self._v_start or v_end
         for c in (0, 1):
             a = v_end[c] - v0[c]
@@ -132,7 +150,7 @@ class FilteredMassRegression:
         return math.sqrt(sigma2 * inv00) / self.theta[0]
 
 
-class DifferencedMassRegression:
+class DifferencedMassRegression(MassRegression):
     """The thesis's differenced regression (eq. 5.16) by RLS (eq. 5.17), x and y stacked."""
 
     def __init__(self, *, n_agents: int) -> None:
@@ -168,8 +186,6 @@ class DifferencedMassRegression:
         if th2 <= 0.0 or self.elapsed == 0.0:
             return None
         return self.n * self._dt / th2
-
-    mass_rel_std = None
 
 
 def _solve_small(N: list[list[float]], b: list[float]) -> list[float] | None:

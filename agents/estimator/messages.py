@@ -1,7 +1,7 @@
 """What goes into and comes out of one agent's estimator step.
 
 These are the transport-free counterparts of the `meas`, `share` and `estimate` messages of
-DESIGN.md; the agent process and the replay engine convert them to and from the wire.
+docs/design.md; the agent process and the replay engine convert them to and from the wire.
 
 Each class writes its `__init__` out, with @dataclass(init=False) for the rest: a compiled build
 (mypyc) compiles a written `__init__`, while the one @dataclass generates stays interpreted, and

@@ -1,6 +1,7 @@
 """Stage 9: the observer of the centre of mass z_C and the inertia J (thesis §5, eq. 5.10).
 
-True system (ALGORITHM.md), with x1,2 = z_C, x3 = ω, x4 = 1/J, inputs u1,2 = f̃, u3 = η̃:
+True system (docs/algorithm.md), with x1,2 = z_C (m, body offsets in the world frame), x3 = ω
+(rad/s), x4 = 1/J (1/(kg·m²)), inputs u1,2 = f̃ (N), u3 = η̃ (N·m):
 `ẋ1 = -x2 x3, ẋ2 = x1 x3, ẋ3 = x4 (x1 u2 - x2 u1) + x4 u3, ẋ4 = 0, y = x3`.
 In ξ = (x1 x4, x2 x4, x3, x4) and with the measured y in place of x3 in the rotation, the model is
 linear in ξ with time-varying coefficients:
@@ -10,12 +11,32 @@ linear in ξ with time-varying coefficients:
 * `KalmanCoMObserver` (default): the thesis's observer corrects every state in proportion to the
   output error y - ξ̂3 with fixed gains (u2, -u1, k_e, k u3); here the same structure gets its gains
   from a Kalman filter on this linear model, so they are large while the estimates are uncertain and
-  shrink as information accumulates (least-squares averaging of the noise). The prediction uses the
-  second-order transition `I + A dt + (A dt)²/2` (error ~(|A| dt)³, 1e-8 here), in a structured
-  form. It runs on blocks of `period_s` (10 ms): the inputs are averaged over the block and the
-  block's ω measurements enter as one averaged measurement (variance R/count) at their mean time —
-  the parameters change on a scale of seconds, so this loses nothing and costs a fifth.
-  Optional 5th state β = b/J: viscous rotational friction, `ẋ3 -= β y`.
+  shrink as information accumulates (least-squares averaging of the noise). It runs on blocks of
+  `period_s` (`obs_period_s`, 40 ms = 20 ticks at 500 Hz): the inputs u and the rotation rate are
+  averaged over the block and the block's ω measurements enter as one averaged measurement
+  (variance R/count) at their mean time — the parameters change on a scale of seconds, so this
+  loses nothing, and the filter's matrices are touched once per block instead of every tick.
+
+  State ξ = (ξ1, ξ2, ξ3, ξ4) = (z_Cx/J, z_Cy/J, ω, 1/J); units 1/(kg·m), 1/(kg·m), rad/s,
+  1/(kg·m²). Prior ξ(0) = (0, 0, ω̂0, 1/j_init), P(0) = diag(100, 100, σ², 100) (diffuse:
+  |z_C|/J and 1/J up to ~10).
+
+  Transition over a step of Δ (s) with the block's mean rate y and inputs u held (`predict`), the
+  second-order expansion F = I + A Δ + (A Δ)²/2 (error ~(|A| Δ)³, 1e-8 here), exactly:
+
+      F = [[ c,                  -s,                  0, 0    ],      c = 1 - y² Δ²/2
+           [ s,                   c,                  0, 0    ],      s = y Δ
+           [ u2 Δ - u1 y Δ²/2,  -u1 Δ - u2 y Δ²/2,    1, u3 Δ ],
+           [ 0,                   0,                  0, 1    ]]
+
+  (rows 1-2 turn z_C/J with the body, row 3 integrates ω̇ = (z_C × f̃ + η̃)/J); in units, F's
+  row 3 maps ξ1,2 (1/(kg·m)) and ξ4 (1/(kg·m²)) to rad/s through N·s and N·m·s.
+  Process noise Q = diag(0, 0, q Δ, 0): only ω is driven (q = `obs_omega_q`, rad²/s³, which covers
+  the input errors); the parameters are constants. P ← F P Fᵀ + Q.
+
+  Measurement (`correct`): y = H ξ + v with H = [0, 0, 1, 0], y the block's mean per-edge ω
+  sample (rad/s, stage 6 before the tracker), R = σ²/count with σ = `obs_meas_std` (rad/s).
+  K = P Hᵀ / (H P Hᵀ + R), ξ ← ξ + K (y - ξ3), P ← P - K H P.
 * `ThesisCoMObserver` (preset "thesis"): eq. 5.10 in ξ = (x1 x4, x2 x4, x3, x4/k) with fixed k_e
   and k, integrated by backward Euler as in the thesis's Simulink set-up. Its Lyapunov function
   V = ½‖e‖² has V̇ = -k_e e3² exactly.
@@ -27,13 +48,37 @@ from __future__ import annotations
 
 import math
 
+from agents.estimator.config import EstimatorConfig
 from agents.estimator.planar import Vec2
 
 _X4_MIN = 1e-3  # 1/J floor: keeps the recovery finite (J ≤ 1000 kg·m²)
 
 
-class _Recovery:
-    """J = 1/x̂4 and z_C = (ξ̂1, ξ̂2)/x̂4, shared by both observers (the corrected recovery)."""
+class CoMObserver:
+    """The interface of both observers, and the recovery J = 1/x̂4, z_C = (ξ̂1, ξ̂2)/x̂4 (the
+    corrected one) they share. `elapsed` is the time (s) the observer has integrated."""
+
+    elapsed: float
+
+    def step(self, y_meas: float | None, y_rot: float, u: tuple[float, float, float],
+             dt: float) -> None:
+        """One tick of dt (s): ω measured at its start (rad/s, or None), the filtered ω̂ for the
+        rotation, and the inputs u = (f̃x N, f̃y N, η̃ N·m) held over it."""
+        raise NotImplementedError
+
+    def bridge_gap(self, angle: float, omega: float) -> None:
+        """Cross a stretch of unknown inputs during which the body turned by `angle` (rad) and
+        ends turning at `omega` (rad/s). The fixed-gain observer has nothing to restart."""
+
+    @property
+    def pending_s(self) -> float:
+        """Time (s) from the state's instant to now: the part of an open block not yet run."""
+        return 0.0
+
+    @property
+    def inertia_rel_std(self) -> float:
+        """Relative standard deviation of Ĵ; 0 for an observer without an uncertainty estimate."""
+        return 0.0
 
     @property
     def inv_inertia(self) -> float:
@@ -55,29 +100,36 @@ class _Recovery:
         return (a / c, b / c)
 
 
-class KalmanCoMObserver(_Recovery):
-    """Kalman-gain version of eq. 5.10. Units: ξ1,2 in 1/(kg·m), ξ3 rad/s, ξ4 1/(kg·m²)."""
+def new_observer(cfg: EstimatorConfig, omega0: float) -> CoMObserver:
+    """The observer `cfg.observer`, started at ω = omega0 (rad/s)."""
+    if cfg.observer == "kalman":
+        return KalmanCoMObserver(omega0=omega0, j_init=cfg.j_init, meas_std=cfg.obs_meas_std,
+                                 omega_q=cfg.obs_omega_q, period_s=cfg.obs_period_s)
+    return ThesisCoMObserver(omega0=omega0, j_init=cfg.j_init, ke=cfg.observer_ke,
+                             k=cfg.observer_k)
+
+
+class KalmanCoMObserver(CoMObserver):
+    """Kalman-gain version of eq. 5.10 (F, H, Q above). Units: ξ1,2 in 1/(kg·m), ξ3 rad/s,
+    ξ4 1/(kg·m²)."""
 
     def __init__(self, *, omega0: float, j_init: float, meas_std: float, omega_q: float,
-                 param_memory_s: float, friction: bool, period_s: float = 0.01) -> None:
-        self.n = 5 if friction else 4
+                 period_s: float) -> None:
         self.period_s = period_s
         self._blk_t = self._blk_y = self._blk_ty = self._blk_rot = 0.0
         self._blk_n = 0
         self._blk_u = [0.0, 0.0, 0.0]
-        self.x = [0.0, 0.0, omega0, 1.0 / j_init] + ([0.0] if friction else [])
-        # Diffuse prior: |z_C|/J up to ~10, 1/J up to ~10, β up to ~3.
-        p0 = [100.0, 100.0, meas_std * meas_std, 100.0] + ([10.0] if friction else [])
-        self.P = [[p0[i] if i == j else 0.0 for j in range(self.n)] for i in range(self.n)]
+        self.x = [0.0, 0.0, omega0, 1.0 / j_init]
+        p0 = [100.0, 100.0, meas_std * meas_std, 100.0]
+        self.P = [[p0[i] if i == j else 0.0 for j in range(4)] for i in range(4)]
         self.r = meas_std * meas_std
         self.omega_q = omega_q
-        self.memory = param_memory_s
         self.elapsed = 0.0
 
     def step(self, y_meas: float | None, y_rot: float, u: tuple[float, float, float],
              dt: float) -> None:
-        """One tick: ω measured at the start of the interval (or None), the filtered ω for the
-        rotation, and the inputs u = (f̃x, f̃y, η̃) held over the interval of dt (s)."""
+        """One tick into the open block; at the block's end: predict to the mean time of its ω
+        measurements, correct with their mean, predict to the block's end (or only predict)."""
         if y_meas is not None:
             self._blk_y += y_meas
             self._blk_ty += self._blk_t
@@ -104,44 +156,40 @@ class KalmanCoMObserver(_Recovery):
             self._blk_n = 0
             bu[0] = bu[1] = bu[2] = 0.0
 
-    def correct(self, y_meas: float, r: float | None = None) -> None:
-        """Measurement update with a measurement of ω (rad/s) at the state's time, of variance r
-        ((rad/s)², default: obs_meas_std²)."""
+    def correct(self, y_meas: float, r: float) -> None:
+        """Measurement update with H = [0, 0, 1, 0]: ω measured (rad/s) at the state's time, of
+        variance r ((rad/s)²)."""
         P, x = self.P, self.x
-        s = P[2][2] + (self.r if r is None else r)
+        s = P[2][2] + r
         nu = y_meas - x[2]
-        k = [P[i][2] / s for i in range(self.n)]
+        k = [P[i][2] / s for i in range(4)]
         p2 = list(P[2])
-        for i in range(self.n):
+        for i in range(4):
             x[i] += k[i] * nu
             ki = k[i]
             row = P[i]
-            for j in range(self.n):
+            for j in range(4):
                 row[j] -= ki * p2[j]
 
     def predict(self, y_rot: float, u: tuple[float, float, float], dt: float) -> None:
-        """Propagate by dt (s) with ω = y_rot in the rotation and inputs u = (f̃x, f̃y, η̃)
-        held over the interval (zero-order hold)."""
+        """ξ ← F ξ, P ← F P Fᵀ + Q over dt (s), with ω = y_rot in the rotation and the inputs
+        u = (f̃x, f̃y, η̃) held over the interval (zero-order hold)."""
         u1, u2, u3 = u
-        n = self.n
         h = 0.5 * dt * dt
         c = 1.0 - y_rot * y_rot * h
         sn = y_rot * dt
         p20 = u2 * dt - u1 * y_rot * h
         p21 = -u1 * dt - u2 * y_rot * h
         p23 = u3 * dt
-        p24 = -y_rot * dt if n == 5 else 0.0
         x = self.x
         x0, x1 = x[0], x[1]
-        x[2] += p20 * x0 + p21 * x1 + p23 * x[3] + (p24 * x[4] if n == 5 else 0.0)
+        x[2] += p20 * x0 + p21 * x1 + p23 * x[3]
         x[0] = c * x0 - sn * x1
         x[1] = sn * x0 + c * x1
-        # P ← Φ P Φᵀ with the structured Φ: rows first (Φ P), then columns ((Φ P) Φᵀ).
+        # P ← F P Fᵀ with the structured F: rows first (F P), then columns ((F P) Fᵀ).
         P = self.P
         r0, r1, r2, r3 = P[0], P[1], P[2], P[3]
         new2 = [p20 * a + p21 * b + d + p23 * e for a, b, d, e in zip(r0, r1, r2, r3)]
-        if n == 5:
-            new2 = [v + p24 * f for v, f in zip(new2, P[4])]
         P[0] = [c * a - sn * b for a, b in zip(r0, r1)]
         P[1] = [sn * a + c * b for a, b in zip(r0, r1)]
         P[2] = new2
@@ -149,19 +197,8 @@ class KalmanCoMObserver(_Recovery):
             a, b = row[0], row[1]
             row[0] = c * a - sn * b
             row[1] = sn * a + c * b
-            v = p20 * a + p21 * b + row[2] + p23 * row[3]
-            if n == 5:
-                v += p24 * row[4]
-            row[2] = v
+            row[2] = p20 * a + p21 * b + row[2] + p23 * row[3]
         P[2][2] += self.omega_q * dt
-        if self.memory > 0.0:
-            # Exponential forgetting of the parameter block: P ← D P D, D = diag(√g, √g, 1, √g..).
-            g = math.sqrt(1.0 + dt / self.memory)
-            scale = [g, g, 1.0, g, g][:n]
-            for i in range(n):
-                row = P[i]
-                for j in range(n):
-                    row[j] *= scale[i] * scale[j]
         self.elapsed += dt
 
     def bridge_gap(self, angle: float, omega: float) -> None:
@@ -176,7 +213,7 @@ class KalmanCoMObserver(_Recovery):
         P[0], P[1] = ([c * a - s * b for a, b in zip(P[0], P[1])],
                       [s * a + c * b for a, b in zip(P[0], P[1])])
         x[2] = omega
-        for j in range(self.n):
+        for j in range(4):
             P[2][j] = P[j][2] = 0.0
         P[2][2] = 10.0 * self.r
         self._blk_t = self._blk_y = self._blk_ty = self._blk_rot = 0.0
@@ -200,13 +237,8 @@ class KalmanCoMObserver(_Recovery):
         """Relative standard deviation of Ĵ from the filter's covariance."""
         return math.sqrt(max(self.P[3][3], 0.0)) / self.inv_inertia
 
-    @property
-    def friction(self) -> float | None:
-        """b̂ = β̂ Ĵ (N·m·s/rad) when the friction state is on."""
-        return self.x[4] * self.inertia if self.n == 5 else None
 
-
-class ThesisCoMObserver(_Recovery):
+class ThesisCoMObserver(CoMObserver):
     """Eq. 5.10 with fixed gains k_e (`ke`) and k (`k`), backward Euler (thesis Fig. 5.13 set-up)."""
 
     def __init__(self, *, omega0: float, j_init: float, ke: float, k: float) -> None:
@@ -239,20 +271,12 @@ class ThesisCoMObserver(_Recovery):
             self.xi[3] = _X4_MIN / self.k
         self.elapsed += dt
 
-    pending_s = 0.0  # integrates every tick
-
     @property
     def inv_inertia(self) -> float:
         return max(self.k * self.xi[3], _X4_MIN)
 
     def _xi12(self) -> Vec2:
         return (self.xi[0], self.xi[1])
-
-    @property
-    def inertia_rel_std(self) -> float:
-        return 0.0  # fixed-gain observer: no uncertainty estimate
-
-    friction = None
 
 
 def _solve4(M: list[list[float]], b: list[float]) -> list[float]:

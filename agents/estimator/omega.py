@@ -1,6 +1,6 @@
 """Stage 6: the angular rate from the edges, and its tracking filter.
 
-Per edge, `ω = (Q z_ij)ᵀ ż_ij / ‖z_ij‖²` (ALGORITHM.md stage 6; the thesis's
+Per edge, `ω = (Q z_ij)ᵀ ż_ij / ‖z_ij‖²` (docs/algorithm.md stage 6; the thesis's
 `-(z_ijᵀ ż_ij⊥)/(z_ijᵀ z_ij)`), computed in `edge.py`; the agent averages its edges. The average
 carries the velocity noise undiminished (σ ≈ √2 σ_v / ‖z_ij‖ per sample), so it is smoothed by an
 α-β tracker (a steady-state Kalman filter for a constant-ω̇ model): no lag on ramps of ω, a lag of
@@ -10,10 +10,6 @@ about ω̈/ω_n² on curvature, noise reduced by about √(ω_n Ts).
 from __future__ import annotations
 
 import math
-
-
-def average(values: list[float]) -> float | None:
-    return sum(values) / len(values) if values else None
 
 
 class RateTracker:

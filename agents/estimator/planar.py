@@ -12,21 +12,7 @@ Vec2 = tuple[float, float]
 ZERO: Vec2 = (0.0, 0.0)
 
 
-def perp(v: Vec2) -> Vec2:
-    """`Q v` with `Q = [[0, -1], [1, 0]]`: rotation by +90° (ALGORITHM.md notation, `v⊥`)."""
-    return (-v[1], v[0])
-
-
 def rotate(v: Vec2, angle: float) -> Vec2:
     """`R(angle) v`, angle in rad."""
     c, s = math.cos(angle), math.sin(angle)
     return (c * v[0] - s * v[1], s * v[0] + c * v[1])
-
-
-def norm(v: Vec2) -> float:
-    return math.hypot(v[0], v[1])
-
-
-def wrap_angle(a: float) -> float:
-    """Map an angle to [-π, π)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi

@@ -1,4 +1,4 @@
-"""Stage 3b: the sign of d_ij, i.e. the sense of rotation (ALGORITHM.md, stage 3b).
+"""Stage 3b: the sign of d_ij, i.e. the sense of rotation (docs/algorithm.md, stage 3b).
 
 Velocities at one instant cannot tell (ω, z_ij) from (-ω, -z_ij); only the sense in which the edge
 direction y_ij turns over time can, and sign(d_ij) = -sign(ω). Both trackers return sign(ω) as

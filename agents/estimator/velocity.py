@@ -1,6 +1,6 @@
 """Stage 10: the velocity of the centre of mass from one contact point.
 
-`v_C = v_i - ω Q (ẑ_i + ẑ_C)` (rigid body, with `z_C = p_G - p_C`; ALGORITHM.md stage 10 — the
+`v_C = v_i - ω Q (ẑ_i + ẑ_C)` (rigid body, with `z_C = p_G - p_C`; docs/algorithm.md stage 10 — the
 thesis drops the Q).
 """
 
