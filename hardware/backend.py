@@ -1,6 +1,6 @@
 """What a rig backend gives the hardware process, whatever drives it (simulation or the real rig).
 
-The hardware process is the clock of a run (DESIGN.md, "Processes and time"): at every tick k it
+The hardware process is the clock of a run (docs/design.md, "Processes and time"): at every tick k it
 asks its backend for one `RigTick` and publishes it — one measurement per agent on `NS/rig/meas/<i>`,
 the truth on `NS/rig/truth`, and (at ≥ 10 Hz) the status on `NS/rig/status`. In closed loop it hands
 the agents' latest force commands to the backend instead of letting it excite the load itself.
@@ -34,7 +34,7 @@ class RigTick:
 
     meas:   agent id -> measurement (every agent, every tick; a backend without fresh data repeats
             its last value and says so in `status`)
-    truth:  the `truth` message fields of DESIGN.md (p_c, theta, v_c, omega, contacts, m, J, z_c, z)
+    truth:  the `truth` message fields of docs/design.md (p_c, theta, v_c, omega, contacts, m, J, z_c, z)
             — exact in simulation, mocap-derived on the real rig; None when unknown
     status: the `status` message fields (rotor_hz, servo_rad, battery_v, armed, fault, rig)
     """

@@ -1,6 +1,6 @@
 """A turret's force from its rotor speed and servo angle, and back (sans-I/O).
 
-Shared by the simulated rig and the real one (ALGORITHM.md "ROSPO platform numbers", THESIS.md
+Shared by the simulated rig and the real one (docs/algorithm.md "ROSPO platform numbers", the thesis
 §3 "Input Forces"):
 
 * thrust law ``|f| = k_w w²`` with ``k_w = 6.5e-4 N/Hz²`` and ``w`` the rotor speed in Hz (rev/s);
@@ -42,7 +42,7 @@ K_W = 6.5e-4
 """Thrust coefficient of the ROSPO propellers, N/Hz² (thesis §3)."""
 
 SPEED_LIMITS_HZ = (16.0, 90.0)
-"""Rotor speed bounds of the LAAS controllers, Hz (TK3.md)."""
+"""Rotor speed bounds of the LAAS controllers, Hz (docs/tk3.md)."""
 
 SERVO_LIMITS_RAD = (-math.pi / 2.0, math.pi / 2.0)
 """Servo hard limits of the turret board, rad (±90°, ``hardware.rospo.servo_protocol``)."""

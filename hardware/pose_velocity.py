@@ -3,7 +3,7 @@
 Shared by the real rig (poses from OptiTrack NatNet) and the simulated rig (mocap-like noisy
 poses): numbers in, numbers out, on the frames' own time base (never packet arrival).
 
-Floor plane (``shared/NATNET.md``, "Poses to velocities"). Motive's world is Y-up by default,
+Floor plane (``docs/natnet.md``, "Poses to velocities"). Motive's world is Y-up by default,
 Z-up optionally; both map to a right-handed planar frame (x, y) with the yaw ψ counter-clockwise
 about the up axis, measured as the heading of the body's x axis:
 
@@ -89,7 +89,7 @@ def floor_position(position: Vec3, up_axis: UpAxis) -> tuple[float, float]:
 def yaw_from_quaternion(orientation: Quat, up_axis: UpAxis) -> float:
     """Yaw ψ (rad, in (-π, π]) of the body x axis about the up axis, from (qx, qy, qz, qw).
 
-    Z-up: ``ψ = atan2(2(qw qz + qx qy), 1 - 2(qy² + qz²))`` (NATNET.md);
+    Z-up: ``ψ = atan2(2(qw qz + qx qy), 1 - 2(qy² + qz²))`` (docs/natnet.md);
     Y-up: ``ψ = atan2(2(qw qy - qx qz), 1 - 2(qy² + qz²))`` (same heading, floor (X, -Z)).
     The quaternion is normalised first; ``ValueError`` if it is zero or not finite.
     """

@@ -1,4 +1,4 @@
-"""The hardware process (``agents hardware``): the clock of a run (DESIGN.md, "Processes and time").
+"""The hardware process (``agents hardware``): the clock of a run (docs/design.md, "Processes and time").
 
 It opens a Zenoh **peer** session, declares ``NS/alive/rig``, waits until every agent's token
 ``NS/alive/agent/<i>`` is alive (unless told not to; a timeout ends the process with one error

@@ -10,7 +10,8 @@ from itertools import pairwise
 import pytest
 
 from agents.estimator.ledger import Ledger, centroid_coefficients
-from agents.runtime.accuracy import NOISE_FREE_TARGETS, run_case
+from agents.runtime.accuracy import run_case
+from agents.runtime.targets import NOISE_FREE_TARGETS
 from topologies import load_topology
 from transport.faults import FaultPlan, GilbertElliott, LinkFaults, Partition
 

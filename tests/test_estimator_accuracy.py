@@ -11,7 +11,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
-from agents.runtime.accuracy import CASES, NOISE_FREE_TARGETS, NOISY_TARGETS, run_case
+from agents.runtime.accuracy import CASES, run_case
+from agents.runtime.targets import NOISE_FREE_TARGETS, NOISY_TARGETS
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Each estimator stage against exact rigid-body truths (ALGORITHM.md), one concept per test."""
+"""Each estimator stage against exact rigid-body truths (docs/algorithm.md), one concept per test."""
 
 from __future__ import annotations
 

@@ -34,7 +34,7 @@ def test_thrust_is_k_w_times_speed_squared():
         fx, fy = turret_force_body(w, 0.0)
         assert fx == pytest.approx(6.5e-4 * w * w, rel=1e-15)
         assert fy == 0.0
-    # The TK3.md figure: about 5 N per rotor at 90 Hz.
+    # The docs/tk3.md figure: about 5 N per rotor at 90 Hz.
     assert ROSPO.max_thrust_n == pytest.approx(5.265)
     assert ROSPO.min_thrust_n == pytest.approx(0.1664)
 

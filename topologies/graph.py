@@ -1,4 +1,4 @@
-"""The communication graph: agents, undirected edges, and the checks of DESIGN.md's topology contract."""
+"""The communication graph: agents, undirected edges, and the checks of docs/design.md's topology contract."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""msgpack codec of the rospo-agents messages, validated at the boundary (DESIGN.md, "Zenoh").
+"""msgpack codec of the rospo-agents messages, validated at the boundary (docs/design.md, "Zenoh").
 
 Sans-I/O: bytes in, dict out (and back). Every message kind has one schema, written as data in
 :data:`SCHEMAS` (field name -> :class:`Field`). From that data this module derives, once at
@@ -651,7 +651,7 @@ assert set(_JSON_TYPES) == set(TYPES)
 
 
 def json_schema(kind: str) -> dict[str, Any]:
-    """JSON Schema (draft 2020-12) of a ``kind`` message as recorded in JSON (DESIGN.md, Files)."""
+    """JSON Schema (draft 2020-12) of a ``kind`` message as recorded in JSON (docs/design.md, Files)."""
     try:
         schema = SCHEMAS[kind]
     except KeyError:

@@ -1,4 +1,4 @@
-"""What one receiver's incoming fault links deliver, in delivery order (DESIGN.md, "Fault model":
+"""What one receiver's incoming fault links deliver, in delivery order (docs/design.md, "Fault model":
 faults apply at the receiver).
 
 Sans-I/O and clock-free: the caller says when a message physically arrived (`arrive`, with the

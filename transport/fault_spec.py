@@ -1,4 +1,4 @@
-"""Parsing and validation of fault specifications (DESIGN.md, "Faults (contract)").
+"""Parsing and validation of fault specifications (docs/design.md, "Faults (contract)").
 
 Three sources, one vocabulary:
 

@@ -2,7 +2,7 @@
 bursts, duplication, reordering — and the partitions and live changes of a run's plan.
 
 Pure data with validation; judging messages is `transport.link_model`'s, parsing user input is
-`transport.fault_spec`'s (DESIGN.md, "Faults (contract)").
+`transport.fault_spec`'s (docs/design.md, "Faults (contract)").
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ class GilbertElliott:
 
 @dataclass(frozen=True)
 class LinkFaults:
-    """Fault settings of one directed link (DESIGN.md, "Faults (contract)"); times in seconds."""
+    """Fault settings of one directed link (docs/design.md, "Faults (contract)"); times in seconds."""
 
     delay: float = 0.0
     jitter: float = 0.0

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the rospo-agents contract (DESIGN.md, "Zenoh (contract)").
+"""Zenoh key expressions of the rospo-agents contract (docs/design.md, "Zenoh (contract)").
 
 Every key is built from a namespace ``NS`` (default ``rospo``) so that concurrent runs on one
 network stay apart. Pure functions: strings in, strings (or a parsed tuple) out.

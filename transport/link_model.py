@@ -1,7 +1,7 @@
 """One directed link's seeded fault process (`LinkModel`) and its counters (`LinkStats`).
 
 Sans-I/O: no clock, no socket, no thread. Every time is a float in seconds handed in by the caller
-(rig time), so the same model judges messages identically live and offline (DESIGN.md, "Faults
+(rig time), so the same model judges messages identically live and offline (docs/design.md, "Faults
 (contract)"); `transport.delivery` queues what it delivers.
 
 Semantics follow Linux netem where netem defines them:
@@ -93,7 +93,7 @@ class LinkStats:
     delay_p99: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """The run summary's per-link shape (DESIGN.md, "Run summary"); delays in ms."""
+        """The run summary's per-link shape (docs/design.md, "Run summary"); delays in ms."""
 
         def ms(v: float | None) -> float | None:
             return None if v is None else round(v * 1e3, 4)

@@ -4,7 +4,7 @@ It subscribes only to its own measurement key and its neighbours' share keys (ne
 communication is enforced here: Zenoh's gossip makes the transport a full mesh), steps once per
 measurement, and publishes its share (every tick) and its estimate (every `estimate_every`-th
 tick: 100 Hz by default, what a table, a plot or a recording needs; every tick with 1). Each
-neighbour's messages pass through the fault model of link j→i at arrival (DESIGN.md: faults
+neighbour's messages pass through the fault model of link j→i at arrival (docs/design.md: faults
 apply at the receiver), judged on rig time so that scheduled partitions happen at the same tick
 as offline.
 

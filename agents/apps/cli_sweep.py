@@ -1,4 +1,4 @@
-"""`agents sweep` and `agents report` (DESIGN.md, "CLI (contract)"); registered in agents.apps.cli.
+"""`agents sweep` and `agents report` (docs/design.md, "CLI (contract)"); registered in agents.apps.cli.
 
 Bad values raise ValueError / FaultSpecError / SweepError / ReportError with one line naming the
 option; the main CLI prints it without a traceback.

@@ -8,7 +8,7 @@ SOURCE is one of
   network as the agents saw it (latency, stale neighbour messages), each directed link's loss,
   delay and stale counts over time (from the agents' health reports), and the final link
   statistics when the recording holds the run summary; a table of final estimates and errors;
-- a run summary (``summary.json``, DESIGN.md "Run summary"): the final estimates and errors per
+- a run summary (``summary.json``, docs/design.md "Run summary"): the final estimates and errors per
   agent (table and bar chart) and the link statistics;
 - a sweep directory (``sweep.json`` + ``runs.csv``): the sweep's plots and page again
   (:func:`agents.apps.sweep_page.render_sweep`), the page named ``report.md``.

@@ -57,7 +57,7 @@ def run_task(task: CellTask) -> CellOutcome:
 
 
 def cell_summary(task: CellTask, run: CellRun) -> dict[str, Any]:
-    """The cell's run summary (DESIGN.md "Run summary"), with each agent's RMS errors and
+    """The cell's run summary (docs/design.md "Run summary"), with each agent's RMS errors and
     convergence times and a ``sweep`` entry naming the cell."""
     cell, result, topo = task.cell, run.replay, run.topology
     windows = result.windows or {}

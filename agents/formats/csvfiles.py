@@ -1,4 +1,4 @@
-"""The CSV file contracts of DESIGN.md: measurements in, estimates out, and ground truth.
+"""The CSV file contracts of docs/design.md: measurements in, estimates out, and ground truth.
 
 Reading validates at the boundary: a bad file raises `DataError` with one line naming the row
 (1-based line number) and the problem — never a traceback.

@@ -1,4 +1,4 @@
-"""MCAP recordings of a run (DESIGN.md, "Files (contract)": Recording).
+"""MCAP recordings of a run (docs/design.md, "Files (contract)": Recording).
 
 Layout of a recording:
 

@@ -1,4 +1,4 @@
-"""The run summary of DESIGN.md (`--summary FILE`): configuration, final estimates, errors against
+"""The run summary of docs/design.md (`--summary FILE`): configuration, final estimates, errors against
 truth at the last tick, per-agent health, link statistics and why the run stopped."""
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ sweep's main one — and read back by `agents report DIR` and by a resumed sweep
 - ``sweep.json``: the spec, the resolved graph, the input's identity and the list of cell ids
   (:func:`write_sweep_meta`, :func:`load_sweep`);
 - ``runs.csv``: one row per finished cell (:data:`COLUMNS`), appended, flushed and fsynced as
-  each cell finishes; ``runs/<cell-id>.json``: that run's summary (DESIGN.md "Run summary", plus
+  each cell finishes; ``runs/<cell-id>.json``: that run's summary (docs/design.md "Run summary", plus
   ``rms``/``convergence_s`` per agent and a ``sweep`` entry), written before its row
   (:class:`RunStore`). A killed sweep leaves at worst a torn last line, which reading skips.
 """

@@ -1,4 +1,4 @@
-"""Estimator messages to and from the wire dicts of DESIGN.md (msgpack via `transport.codec`).
+"""Estimator messages to and from the wire dicts of docs/design.md (msgpack via `transport.codec`).
 
 The estimator's `Share` carries its consensus states stage by stage; on the wire stage 1 travels as
 `xf` (f_x, f_y) and `xeta` (η), stage s ≥ 2 as `aux["x<s>"]`. Agent ids are strings as map keys.

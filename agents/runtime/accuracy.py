@@ -3,8 +3,7 @@
 A case is a topology, a load ("rospo" or a `LoadParams.random` seed) and a contact-velocity noise;
 its result is the worst agent's error per quantity over the final window — the maximum without
 noise, the RMS with it (the foundation issue's definition) — to be held against the targets of
-agents.runtime.targets (re-exported here for tests/test_estimator_accuracy.py and
-tests/test_delay_tolerance.py, which import them from this module).
+agents.runtime.targets.
 """
 
 from __future__ import annotations
@@ -13,8 +12,6 @@ from agents.estimator import preset as get_preset
 from agents.runtime.replay import replay
 from agents.runtime.scoring import worst
 from agents.runtime.simulate import simulate_load
-from agents.runtime.targets import NOISE_FREE_TARGETS as NOISE_FREE_TARGETS
-from agents.runtime.targets import NOISY_TARGETS as NOISY_TARGETS
 from hardware.sim.load import LoadParams
 from topologies import load_topology
 from transport.faults import FaultPlan

@@ -1,4 +1,4 @@
-"""One agent's runtime: its tick discipline around the estimator, sans-I/O (DESIGN.md, "Processes
+"""One agent's runtime: its tick discipline around the estimator, sans-I/O (docs/design.md, "Processes
 and time").
 
 Everything an agent does between the network and its estimator, driven by events on a clock the
@@ -215,7 +215,7 @@ class AgentRuntime:
                 for key, stats in self.deliveries.stats().items()}
 
     def health(self, neighbour_rejects: dict[int, int] | None = None) -> dict[str, Any]:
-        """Counters for the supervisor's table and the run summary (DESIGN.md, "health")."""
+        """Counters for the supervisor's table and the run summary (docs/design.md, "health")."""
         rejected = neighbour_rejects or {}
         stale = {j: self.estimator.counters[j]["stale"] for j in self.neighbours}
         return {

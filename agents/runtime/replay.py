@@ -3,7 +3,7 @@ agent, driven on rig time from recorded or simulated measurements.
 
 Each tick k: every agent's measurement arrives at t_k and is stepped with what its incoming fault
 links have delivered by t_k; then every share arrives at its neighbours, at t_k — so on an ideal
-network a message is seen exactly one tick after it was produced, as DESIGN.md specifies, and a
+network a message is seen exactly one tick after it was produced, as docs/design.md specifies, and a
 live run whose shares all came in time sees exactly the same.
 """
 

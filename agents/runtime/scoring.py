@@ -1,7 +1,7 @@
 """Estimation errors against ground truth: per tick, and summarised over the end of a run.
 
 Errors are absolute for ω (rad/s), z_i, z_C (m) and v_C (m/s) — vector errors are Euclidean norms
-— and relative for J and m, as in the run summary of DESIGN.md. A quantity the agent has not
+— and relative for J and m, as in the run summary of docs/design.md. A quantity the agent has not
 estimated yet counts as missing (inf over a window, None at a tick).
 """
 

@@ -3,7 +3,7 @@
 Grid: loss rate (Bernoulli ``drop``) × constant ``delay``, optionally × ``jitter`` × jitter
 ``distribution`` × Gilbert–Elliott ``burst`` × estimator variant, × seeds (:class:`SweepSpec`).
 Every cell (:class:`Cell`) applies the same :class:`~transport.faults.LinkFaults` to every
-directed link (DESIGN.md, "Faults"), seeded with the cell's seed, and replays either the simulated
+directed link (docs/design.md, "Faults"), seeded with the cell's seed, and replays either the simulated
 load (:class:`SimulatedInput`; the seed also draws the velocity noise) or a given measurement CSV
 and its ground truth (:class:`CsvInput`); :mod:`agents.runtime.sweep_cell` runs it.
 

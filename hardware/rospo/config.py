@@ -1,4 +1,4 @@
-"""The real rig's configuration file (``--rig-config FILE``, DESIGN.md "The real rig"), validated.
+"""The real rig's configuration file (``--rig-config FILE``, docs/design.md "The real rig"), validated.
 
 One TOML file describes the ROSPO platform and how to reach its devices; ``deploy/rig/rospo.toml``
 is the lab's, ``deploy/rig/emulated.toml`` drives the emulated devices. :func:`load_rig_config`
@@ -10,7 +10,7 @@ silently fall back to a default).
 Sections, keys and defaults (angles in the file are in degrees, stored in radians; the list
 order of per-turret keys is the agent order, agent 1 first)::
 
-    [esc]                          MikroKopter Flight-Ctrl, tk3 (shared/TK3.md)      required
+    [esc]                          MikroKopter Flight-Ctrl, tk3 (docs/tk3.md)      required
     port          str              serial device; "emulated" = the emulated rig's pty  required
     baud          int | "auto"     57600, 115200, 500000 or 2000000; "auto" probes     500000
     motors        [int]            ESC motor id (1-8) driving agent 1, 2, ...; their   [1, 2, 3, 4]
@@ -30,7 +30,7 @@ order of per-turret keys is the agent order, agent 1 first)::
     limits_deg    [[min, max]]     calibration: servo travel from neutral (deg),       servo_range
                                    inside [platform] servo_range_deg
 
-    [mocap]                        OptiTrack Motive, NatNet (shared/NATNET.md)       required
+    [mocap]                        OptiTrack Motive, NatNet (docs/natnet.md)       required
     server        str              Motive's address                                    required
     mode          str              "unicast" or "multicast"                            "unicast"
     command_port  int              Motive's command port; 0 = the emulated Motive's    1510

@@ -1,6 +1,6 @@
 """Emulated serial devices of the real rig, and a runner serving them on a pseudo-terminal.
 
-* :class:`FlightCtrlModel` — a MikroKopter Flight-Ctrl with LAAS tk3 firmware (``shared/TK3.md``):
+* :class:`FlightCtrlModel` — a MikroKopter Flight-Ctrl with LAAS tk3 firmware (``docs/tk3.md``):
   answers ``?``, streams ``M``/``B``/``I`` at the requested periods with sequence numbers, starts a
   motor on ``g`` (``starting``, then ``spinning`` after a spin-up delay), tracks ``w`` set-points
   with a first-order rotor response, ignores ``w`` until spinning, drops to the lowest speed when

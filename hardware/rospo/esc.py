@@ -39,7 +39,7 @@ from hardware.ticker import PeriodicThread
 log = logging.getLogger(__name__)
 
 PROBE_BAUDS = (500_000, 115_200, 2_000_000, 57_600)
-"""Rates tried by ``baud="auto"``, in this order (TK3.md; the LAAS host's supported set)."""
+"""Rates tried by ``baud="auto"``, in this order (docs/tk3.md; the LAAS host's supported set)."""
 
 
 class SerialLinkError(Exception):

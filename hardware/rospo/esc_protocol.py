@@ -2,8 +2,8 @@
 
 The session is a state machine without clocks or I/O: every method takes ``now`` (seconds, any
 monotonic origin); :meth:`EscSession.poll` returns the bytes to write, :meth:`EscSession.receive`
-consumes bytes read and returns :class:`Event` objects. Policies are those of ``shared/TK3.md``
-("Starting, running, stopping") and the safety rules of DESIGN.md (real rig):
+consumes bytes read and returns :class:`Event` objects. Policies are those of ``docs/tk3.md``
+("Starting, running, stopping") and the safety rules of docs/design.md (real rig):
 
 * identify: ``?`` sent up to 4 times 500 ms apart; the reply must be a supported firmware;
 * stream periods sent once identified, and re-sent after 500 ms without any frame;

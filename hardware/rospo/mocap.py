@@ -1,6 +1,6 @@
 """Asyncio NatNet client: rigid-body frames from OptiTrack Motive.
 
-A thin driver around the sans-I/O codec :mod:`hardware.rospo.natnet` (``shared/NATNET.md``):
+A thin driver around the sans-I/O codec :mod:`hardware.rospo.natnet` (``docs/natnet.md``):
 
 - unicast: NAT_CONNECT to ``server:command_port`` from the command socket; frames arrive on that
   socket (and are also accepted on ``data_port`` when it can be bound); NAT_KEEPALIVE is sent

@@ -1,7 +1,7 @@
 """NatNet wire codec (OptiTrack Motive's motion-capture stream), sans-I/O.
 
 Bytes in, small frozen dataclasses out, and back: no sockets, clocks or threads here. The layout
-follows ``shared/NATNET.md`` (NaturalPoint's NatNet SDK headers and sample clients, checked against
+follows ``docs/natnet.md`` (NaturalPoint's NatNet SDK headers and sample clients, checked against
 real Motive captures of NatNet 2.5, 2.6, 2.7, 2.9, 2.10 and 3.0 and a hand-built 4.1 frame).
 
 Every datagram is ``u16 message_id, u16 payload_length, payload`` (little-endian). The layouts of
@@ -523,7 +523,7 @@ def version_key(version: tuple[int, ...] | None) -> tuple[int, int]:
 
 @dataclass(frozen=True)
 class _Layout:
-    """Which optional fields a NatNet version carries (NATNET.md, FRAMEOFDATA and MODELDEF)."""
+    """Which optional fields a NatNet version carries (docs/natnet.md, FRAMEOFDATA and MODELDEF)."""
 
     sized: bool  # >= 4.1: every list carries its byte size
     rb_marker_lists: bool  # < 3.0
@@ -798,7 +798,7 @@ def _parse_frame(r: _Reader, version: tuple[int, ...] | None) -> FrameOfData:
         stamps = (r.u64(), r.u64(), r.u64())
     precision: tuple[int | None, int | None] = (None, None)
     if lay.sized:
-        # NATNET.md: whether the 4.1 precision stamp is there is told by what is left.
+        # docs/natnet.md: whether the 4.1 precision stamp is there is told by what is left.
         left = r.remaining
         if left == 8 + 2 + 4:
             precision = (r.u32(), r.u32())

@@ -4,7 +4,7 @@ It drives three links on the hardware process's event loop — the ESC link
 (:class:`~hardware.rospo.esc.EscDriver`, tk3, its own 1 kHz command tick), the servo link
 (:class:`~hardware.rospo.servo.ServoDriver`) and the NatNet client
 (:class:`~hardware.rospo.mocap.MocapClient`) — and turns what they report into one
-:class:`~hardware.backend.RigTick` per tick (DESIGN.md, "The real rig"):
+:class:`~hardware.backend.RigTick` per tick (docs/design.md, "The real rig"):
 
 * **force** of agent i: the *measured* rotor speed w (ESC motor data, Hz) and servo angle s
   (servo feedback, rad from neutral), ``f = k_w w |w| (cos a, sin a)`` with
@@ -39,7 +39,7 @@ varying strength, plus weak station keeping on the CoM; and
 :func:`~hardware.rospo.excitation.allocate_pushing_forces` splits (F, τ) with every turret's
 tangential push ≥ 0. Without ``arm`` nothing is computed and nothing moves.
 
-Safety (DESIGN.md; every stop is kept with its rig time in :attr:`RospoRig.stop_reasons`):
+Safety (docs/design.md; every stop is kept with its rig time in :attr:`RospoRig.stop_reasons`):
 
 * the motors spin only with ``arm`` — without it :meth:`EscDriver.arm` is never called, and the
   ESC session then never produces a ``g``; the servos are not commanded either;

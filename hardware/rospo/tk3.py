@@ -1,6 +1,6 @@
 """Sans-I/O codec of the tk3 serial protocol (host <-> MikroKopter Flight-Ctrl, LAAS firmware).
 
-Implements the facts of ``shared/TK3.md``:
+Implements the facts of ``docs/tk3.md``:
 
 * framing ``'^' payload '$'``, the bytes ``^ $ \\ !`` escaped as ``'\\'`` + bitwise complement,
   ``'!'`` aborts a frame, a new ``'^'`` restarts one, bytes outside frames are ignored, a payload
@@ -34,7 +34,7 @@ FRAME_END = 0x24  # '$'
 ESCAPE = 0x5C  # '\'
 ABORT = 0x21  # '!'
 MAX_PAYLOAD = 64
-"""Longest payload a receiver accepts (TK3.md; the reference decoder's buffer)."""
+"""Longest payload a receiver accepts (docs/tk3.md; the reference decoder's buffer)."""
 
 LOWEST_SPEED_HALF_PERIOD = 32767
 """Half-period (µs) that means "lowest speed" to the ESC."""
@@ -74,7 +74,7 @@ class RejectionLog:
 
 
 def escape_payload(payload: bytes) -> bytes:
-    """Escape ``^ $ \\ !`` as ``'\\'`` + the byte's bitwise complement (TK3.md, Framing)."""
+    """Escape ``^ $ \\ !`` as ``'\\'`` + the byte's bitwise complement (docs/tk3.md, Framing)."""
     if not any(b in _SPECIALS for b in payload):
         return bytes(payload)
     out = bytearray()
@@ -328,7 +328,7 @@ class Imu:
     """``I``: accelerations (m/s²) and angular rates (rad/s), board frame.
 
     ``temperature_raw`` is the optional int16 of the 16-byte variant, passed on unscaled
-    (its unit is not documented in TK3.md).
+    (its unit is not documented in docs/tk3.md).
     """
 
     seq: int
@@ -443,7 +443,7 @@ class MessageDecoder:
     """Flight-Ctrl -> host: ``feed(bytes) -> [Message, ...]`` (framing, decoding, sequences).
 
     Rejection reasons (``rejected``; framing ones are in ``frames.rejected``): ``unknown_type``,
-    ``bad_length`` (length includes the type byte, TK3.md table), ``bad_motor_id``,
+    ``bad_length`` (length includes the type byte, docs/tk3.md table), ``bad_motor_id``,
     ``duplicate`` (same seq as the previous message of that stream; dropped as the C host does).
     """
 

@@ -1,4 +1,4 @@
-"""An excitation that gives the estimator what it needs (ALGORITHM.md, trajectory requirements).
+"""An excitation that gives the estimator what it needs (docs/algorithm.md, trajectory requirements).
 
 The load is made to follow a desired motion chosen in kinematic terms, so the same profile suits
 any mass, inertia and geometry:

@@ -1,7 +1,7 @@
 """A planar rigid load pushed at n contact points: the physics and the ground truth.
 
 State: CoM position p_C (m), heading θ (rad), CoM velocity v_C (m/s), rate ω (rad/s), world frame.
-Dynamics (ALGORITHM.md): `m v̇_C = Σ f_i + f_ext`, `J ω̇ = Σ (R(θ) r_i)⊥ᵀ f_i + Σ τ_i + τ_ext`,
+Dynamics (docs/algorithm.md): `m v̇_C = Σ f_i + f_ext`, `J ω̇ = Σ (R(θ) r_i)⊥ᵀ f_i + Σ τ_i + τ_ext`,
 with r_i the body-frame contact offsets from the CoM. `f_ext`, `τ_ext` are what extensions add
 (wheel friction, in `friction.py`). Contact kinematics are exact: `p_i = p_C + R(θ) r_i`,
 `v_i = v_C + ω Q R(θ) r_i`.
@@ -91,7 +91,7 @@ class LoadState:
 
 @dataclass(frozen=True)
 class Truth:
-    """Ground truth at one instant, in the estimator's quantities (DESIGN.md truth message)."""
+    """Ground truth at one instant, in the estimator's quantities (docs/design.md truth message)."""
 
     t: float
     p_c: Vec2
@@ -129,7 +129,7 @@ class Truth:
                        z=tuple(rot(z) for z in self.z), z_c=rot(self.z_c))
 
     def as_message(self) -> dict[str, object]:
-        """The truth message's fields (DESIGN.md), JSON-ready."""
+        """The truth message's fields (docs/design.md), JSON-ready."""
         return {"p_c": [self.p_c[0], self.p_c[1]], "theta": self.theta,
                 "v_c": [self.v_c[0], self.v_c[1]], "omega": self.omega,
                 "contacts": [[p[0], p[1]] for p in self.contacts], "m": self.m, "J": self.J,

@@ -11,7 +11,7 @@ servo board and Motive drive and observe the same model), so this API is kept st
 * :class:`PlatformProfile` (``"ideal"``, ``"rospo"``), :func:`platform_params`,
   :func:`body_pose` (a planar pose as a Z-up mocap pose).
 
-Model (THESIS.md ch. 3, ALGORITHM.md "ROSPO platform numbers" and "Friction"):
+Model (the thesis, ch. 3, docs/algorithm.md "ROSPO platform numbers" and "Friction"):
 
 * the platform is a :class:`~hardware.sim.load.RigidLoad` (RK4 step, exact contact kinematics);
   turret i sits at the body-frame offset r_i from the CoM (the load's contact i);
@@ -123,7 +123,7 @@ class PlatformProfile:
     @classmethod
     def rospo(cls) -> PlatformProfile:
         """Thesis-like platform. Rotational viscous friction 0.2243 N·m·s/rad is the thesis's
-        identified value (ALGORITHM.md); the linear viscous (1.0 N·s/m) and Coulomb terms
+        identified value (docs/algorithm.md); the linear viscous (1.0 N·s/m) and Coulomb terms
         (0.5 N, 0.1 N·m: ball-bearing wheels under 52 N of weight) are assumptions of this
         model, large against the excitation's ~1 N but not so large that it cannot move the
         platform. Rotors: 16-90 Hz, reversible (tk3 set-points are signed; with ±90° servos a
