@@ -15,10 +15,10 @@ from png_check import assert_png
 from typer.testing import CliRunner
 
 from agents.apps.cli_sweep import report
-from agents.apps.report import (
+from agents.apps.report import make_report
+from agents.apps.report_data import (
     ReportError,
     link_series,
-    make_report,
     phase_segments,
     read_run,
     thin,

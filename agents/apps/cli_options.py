@@ -1,7 +1,8 @@
 """Options shared by several `agents` commands, and their conversion into project objects.
 
-`estimator_config` and `load_params` are the runtime's (agents.runtime.estimator_choice,
-agents.runtime.load_choice), shared with the sweep's worker processes, which must not load typer.
+`estimator_config` and `load_params` wrap the runtime's (agents.runtime.estimator_choice,
+agents.runtime.load_choice, shared with the sweep's worker processes, which must not load typer):
+here their refusals become usage errors, which the CLI reports in one line.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from typing import Annotated
 
 import typer
 
-from agents.runtime.estimator_choice import estimator_config as estimator_config
-from agents.runtime.load_choice import load_params as load_params
+from agents.estimator import EstimatorConfig
+from agents.runtime import estimator_choice, load_choice
+from hardware.sim.load import LoadParams
 from topologies import Topology, load_topology
 from transport.fault_spec import FaultSpecError, faults_from_cli, load_fault_plan, parse_duration
 from transport.faults import FaultPlan
@@ -41,6 +43,27 @@ BurstOpt = Annotated[str | None, typer.Option(
     "--burst", help="Gilbert-Elliott burst loss 'p,r' (netem names: p good→bad, r bad→good).")]
 DuplicateOpt = Annotated[str | None, typer.Option("--duplicate", help="Duplication probability.")]
 ReorderOpt = Annotated[bool, typer.Option("--reorder", help="Let jittered messages overtake.")]
+
+
+class UsageError(ValueError):
+    """An option value that cannot work: reported in one line, without a traceback."""
+
+
+def estimator_config(name: str, rate_hz: float, consensus: str | None = None) -> EstimatorConfig:
+    """The runtime's choice of estimator (agents.runtime.estimator_choice), its refusals as
+    usage errors."""
+    try:
+        return estimator_choice.estimator_config(name, rate_hz, consensus)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def load_params(spec: str, n: int) -> LoadParams:
+    """The runtime's load choice (agents.runtime.load_choice), its refusals as usage errors."""
+    try:
+        return load_choice.load_params(spec, n)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def topology(spec: str) -> Topology:
