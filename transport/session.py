@@ -22,8 +22,10 @@ import json
 import logging
 import re
 import socket
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -204,3 +206,189 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
 def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
     """Zenoh endpoint text for a TCP ``host:port``."""
     return f"tcp/{host}:{port}"
+
+
+# -- secure runs: mutual TLS and access control by role --------------------------------------------
+#
+# Why these choices (deploy/README.md, "Secure runs"):
+#
+# - Every link is TLS with a certificate of the run's own CA (`agents certs make`), checked both
+#   ways (mTLS); the certificate's common name is the role, and the router's access-control
+#   rules grant rights by it. A process without a valid certificate cannot even connect.
+# - A secured process is a Zenoh *client*: it listens on nothing and talks only to the router.
+#   A peer would accept direct connections from other peers, and traffic on those never passes
+#   the router's rules — a rule the router alone enforces would then be a hole.
+# - Everyone enrolled may subscribe to (and receive) anything of the run's namespace; writes are
+#   what is restricted: `hardware` puts `NS/rig/**` (and `NS/ctl/stop`: the rig is the clock and
+#   ends the run at its duration), `agent-i` puts `NS/agent/<i>/**` and declares only its own
+#   liveliness token, `supervisor` puts `NS/ctl/**`, `observer` writes nothing. Everything else
+#   is denied (default deny).
+
+DEFAULT_SECURE_ENDPOINT = "tls/localhost:7447"
+SECURE_CONNECT_TIMEOUT_MS = 10_000
+
+_READ_DECLARATIONS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+_DELIVERIES = ["put", "delete", "liveliness_token", "reply"]
+_WRITES = ["put", "delete"]
+
+
+def _role_files(directory: Path, role: str) -> tuple[Path, Path, Path]:
+    d = Path(directory)
+    files = (d / "ca.pem", d / f"{role}.pem", d / f"{role}.key")
+    if not d.is_dir():
+        raise TransportError(f"--secure {str(d)!r} is not a directory (make one with "
+                             "`agents certs make DIR`)")
+    for f in files:
+        if not f.is_file():
+            raise TransportError(f"--secure {str(d)!r} has no {f.name} (role {role!r}; "
+                                 "`agents certs make DIR --agents N` writes it)")
+    return files
+
+
+def tls_settings(directory: str | Path, role: str) -> dict[str, Any]:
+    """``transport/link/tls`` for ``role``: the CA, the role's certificate on both the listening
+    and the connecting side, and client certificates required (mTLS)."""
+    ca, cert, key = _role_files(Path(directory), role)
+    return {"root_ca_certificate": str(ca), "enable_mtls": True,
+            "listen_certificate": str(cert), "listen_private_key": str(key),
+            "connect_certificate": str(cert), "connect_private_key": str(key),
+            "verify_name_on_connect": True}
+
+
+def _only_tls(name: str, endpoints: Sequence[str]) -> list[str]:
+    out = _endpoints(name, endpoints)
+    plain = [ep for ep in out if not ep.startswith("tls/")]
+    if plain:
+        raise TransportError(f"--secure needs tls/ {name} endpoints, got {plain[0]!r} "
+                             f"(e.g. {DEFAULT_SECURE_ENDPOINT})")
+    return out
+
+
+def secure_client_config(directory: str | Path, role: str, connect: Sequence[str] | None = None,
+                         config_file: str | Path | None = None) -> zenoh.Config:
+    """A process's configuration in a secure run: a TLS client of the router as ``role``.
+
+    ``connect`` defaults to the file's endpoints, else :data:`DEFAULT_SECURE_ENDPOINT`; every
+    endpoint must be ``tls/``. The file's other settings (lease, retries...) are kept.
+    """
+    config = _base_config(config_file)
+    if connect:
+        endpoints = _only_tls("connect", connect)
+    else:
+        try:
+            current = json.loads(config.get_json("connect/endpoints"))
+        except (zenoh.ZError, ValueError):
+            current = None
+        if isinstance(current, dict):
+            current = current.get("client") or []
+        endpoints = _only_tls("connect", current or [DEFAULT_SECURE_ENDPOINT])
+    _insert(config, "mode", "client")
+    _insert(config, "connect/endpoints", endpoints)
+    if not _is_set(config, "connect/timeout_ms"):
+        # A client's open() fails at once when the router is not up yet; wait a while (a lab
+        # machine started before the ODROID), not for ever (a one-shot command must end).
+        _insert(config, "connect/timeout_ms", SECURE_CONNECT_TIMEOUT_MS)
+    _insert(config, "listen/endpoints", [])
+    _insert(config, "transport/link/tls", tls_settings(directory, role))
+    return config
+
+
+def agent_roles(directory: str | Path) -> list[int]:
+    """The agent ids that have a certificate in ``directory`` (``agent-<i>.pem``)."""
+    ids = []
+    for pem in Path(directory).glob("agent-*.pem"):
+        chunk = pem.stem.split("-", 1)[1]
+        if chunk.isdigit() and not chunk.startswith("0"):
+            ids.append(int(chunk))
+    return sorted(ids)
+
+
+def access_control(namespace: str, agent_ids: Sequence[int]) -> dict[str, Any]:
+    """Zenoh ``access_control`` settings for the router: rights by certificate common name.
+
+    Flows are the router's: *ingress* is what a session sends to the router, *egress* what the
+    router forwards to it.
+    """
+    ns = namespace
+    everyone = ["router", "hardware", "supervisor", "observer",
+                *(f"agent-{i}" for i in agent_ids)]
+    rules: list[dict[str, Any]] = [
+        {"id": "read", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": _READ_DECLARATIONS, "key_exprs": [f"{ns}/**"]},
+        {"id": "receive", "permission": "allow", "flows": ["egress"],
+         "messages": _DELIVERIES, "key_exprs": [f"{ns}/**"]},
+        {"id": "rig-writes", "permission": "allow", "flows": ["ingress"], "messages": _WRITES,
+         "key_exprs": [f"{ns}/rig/**", f"{ns}/ctl/stop"]},
+        {"id": "rig-token", "permission": "allow", "flows": ["ingress"],
+         "messages": ["liveliness_token"], "key_exprs": [f"{ns}/alive/rig"]},
+        {"id": "ctl-writes", "permission": "allow", "flows": ["ingress"], "messages": _WRITES,
+         "key_exprs": [f"{ns}/ctl/**"]},
+    ]
+    subjects: list[dict[str, Any]] = [
+        {"id": "everyone", "cert_common_names": everyone},
+        {"id": "hardware", "cert_common_names": ["hardware"]},
+        {"id": "supervisor", "cert_common_names": ["supervisor"]},
+    ]
+    policies: list[dict[str, Any]] = [
+        {"id": "everyone-reads", "rules": ["read", "receive"], "subjects": ["everyone"]},
+        {"id": "hardware-writes", "rules": ["rig-writes", "rig-token"], "subjects": ["hardware"]},
+        {"id": "supervisor-writes", "rules": ["ctl-writes"], "subjects": ["supervisor"]},
+    ]
+    for i in agent_ids:
+        rules += [
+            {"id": f"agent-{i}-writes", "permission": "allow", "flows": ["ingress"],
+             "messages": _WRITES, "key_exprs": [f"{ns}/agent/{i}/**"]},
+            {"id": f"agent-{i}-token", "permission": "allow", "flows": ["ingress"],
+             "messages": ["liveliness_token"], "key_exprs": [f"{ns}/alive/agent/{i}"]},
+        ]
+        subjects.append({"id": f"agent-{i}", "cert_common_names": [f"agent-{i}"]})
+        policies.append({"id": f"agent-{i}-writes", "rules": [f"agent-{i}-writes",
+                                                             f"agent-{i}-token"],
+                         "subjects": [f"agent-{i}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def secure_router(config: zenoh.Config, directory: str | Path, namespace: str) -> zenoh.Config:
+    """Make a router configuration secure: TLS-only listeners with mTLS as ``router``, and the
+    access control of :func:`access_control` for the agents that have certificates."""
+    try:
+        listen = json.loads(config.get_json("listen/endpoints"))
+    except (zenoh.ZError, ValueError):
+        listen = None
+    if isinstance(listen, dict):
+        listen = listen.get("router")
+    _insert(config, "listen/endpoints", _only_tls("listen", listen or []))
+    _insert(config, "transport/link/tls", tls_settings(directory, "router"))
+    ids = agent_roles(directory)
+    if not ids:
+        raise TransportError(f"--secure {str(directory)!r} has no agent-<i>.pem certificates")
+    _insert(config, "access_control", access_control(namespace, ids))
+    return config
+
+
+def write_config(config: zenoh.Config, path: str | Path) -> Path:
+    """Write ``config`` as a complete JSON file that ``--zenoh-config`` reads back as is (how a
+    secure configuration reaches a process that only takes a file)."""
+    p = Path(path)
+    p.write_text(str(config), encoding="utf-8")
+    p.chmod(0o600)
+    return p
+
+
+@contextmanager
+def secure_config_file(directory: str | Path | None, role: str, connect: Sequence[str] | None,
+                       config_file: str | Path | None
+                       ) -> Iterator[tuple[Path | None, tuple[str, ...]]]:
+    """``(zenoh_config, connect)`` for a process that takes a config file and endpoints.
+
+    Without ``directory``: both unchanged. With it: a temporary, complete configuration file of
+    :func:`secure_client_config` (endpoints inside it, so ``connect`` comes back empty), removed
+    on exit — the file holds paths to the key, not the key.
+    """
+    if directory is None:
+        yield (Path(config_file) if config_file is not None else None, tuple(connect or ()))
+        return
+    config = secure_client_config(directory, role, connect, config_file)
+    with tempfile.TemporaryDirectory(prefix="rospo-zenoh-") as tmp:
+        yield write_config(config, Path(tmp) / f"{role}.json5"), ()

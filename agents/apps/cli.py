@@ -34,15 +34,28 @@ def _register_sweep_commands() -> None:
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    """Exception types that mean bad input, reported in one line without a traceback."""
+    """Exception types that mean bad input or a missing file, reported in one line without a
+    traceback. Not ValueError in general: raised anywhere else, it is a bug and keeps its
+    traceback."""
+    from agents.apps.certs import CertsError
+    from agents.apps.report_data import ReportError
     from agents.formats.csvfiles import DataError
+    from agents.formats.recording import RecordingError
     from agents.runtime.replay import ReplayError
+    from agents.runtime.sweep_grid import SweepError
     from topologies import TopologyError
     from transport.fault_spec import FaultSpecError
+    from transport.keys import KeyExprError
     from transport.session import TransportError
 
-    return (DataError, ReplayError, TopologyError, FaultSpecError, TransportError, ValueError,
-            OSError)
+    return (opt.UsageError, DataError, ReplayError, SweepError, ReportError, RecordingError,
+            CertsError, TopologyError, FaultSpecError, KeyExprError, TransportError, OSError)
+
+
+BatchOpt = Annotated[int, typer.Option(
+    "--batch", min=1, max=64, help="Ticks per message: the rig sends each agent's measurements "
+    "B ticks at a time and the agents answer with one share message per batch (fewer wake-ups "
+    "and messages; a share is seen from the next batch on).")]
 
 
 # -- topo ------------------------------------------------------------------------------------------
@@ -161,11 +174,15 @@ def replay(
     reorder: opt.ReorderOpt = False,
     summary: Annotated[Path | None, typer.Option("--summary", help="Run summary JSON to "
                                                  "write.")] = None,
+    batch: Annotated[int | None, typer.Option(
+        "--batch", min=1, max=64, help="Ticks per message, as the live run had them (default: "
+        "the recording's, else 1).")] = None,
     window: Annotated[str, typer.Option("--window", help="Final window for error "
                                         "statistics.")] = "5s",
 ) -> None:
-    """Run one estimator per agent offline, on a virtual clock, neighbours' messages through an
-    in-process network with the given faults (ideal: one tick late)."""
+    """Run one agent runtime per agent offline, on rig time: the live agents' own tick
+    discipline, neighbours' messages through fault links with the given faults (ideal: seen one
+    tick late, or from the next batch on)."""
     from agents.formats.csvfiles import read_truth
     from agents.formats.csvpipe import BackgroundEstimateWriter, BackgroundTicks
     from agents.formats.summary import offline_summary, write_summary
@@ -193,6 +210,8 @@ def replay(
         from agents.formats.recording_input import read_recorded_run
 
         recorded, recorded_truth = read_recorded_run(input, topo.agents)
+        if batch is None:
+            batch = _recorded_batch(input)
         ticks, total = iter(recorded), len(recorded)
         truths = recorded_truth if truth is None else None
         source = str(input)
@@ -210,6 +229,7 @@ def replay(
         with progress_bar("replaying", total) as bar:
             result = run_replay(
                 ticks, topo, cfg, plan=plan, truths=truths, window_s=window_s,
+                batch_ticks=batch or 1,
                 on_estimate=writer.write if writer is not None else None,
                 on_tick=lambda k: bar.update(0, completed=k) if k % 500 == 0 else None)
     finally:
@@ -225,7 +245,22 @@ def replay(
         write_summary(summary, offline_summary(result, {
             "topology": topo.name, "graph": topo.to_dict(), "rate_hz": rate, "seed": seed,
             "faults": plan.to_dict(), "rig": "replay", "estimator": estimator,
-            "consensus": cfg.consensus, "input": source}, "replay"))
+            "consensus": cfg.consensus, "input": source, "batch_ticks": batch or 1}, "replay"))
+
+
+def _recorded_batch(path: Path) -> int:
+    """The ticks per message of a recorded live run (1 for recordings made before batches)."""
+    from agents.formats.recording import read_config
+    from agents.runtime.replay import ReplayError
+
+    text = read_config(path).get("batch_ticks", "1")
+    try:
+        batch = int(text)
+    except ValueError:
+        batch = 0
+    if not 1 <= batch <= 64:
+        raise ReplayError(f"{path}: the recorded batch_ticks {text!r} is not 1 to 64")
+    return batch
 
 
 def _count_ticks(path: Path, n_agents: int) -> int | None:
@@ -244,6 +279,9 @@ ZenohConfigOpt = Annotated[Path | None, typer.Option(
     "--zenoh-config", help="Zenoh JSON5 configuration (multi-host; see deploy/zenoh/).")]
 ConnectOpt = Annotated[list[str] | None, typer.Option(
     "--connect", help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.2:7447 (repeatable).")]
+SecureOpt = Annotated[Path | None, typer.Option(
+    "--secure", help="Certificate directory of `agents certs make`: mutual TLS (tls/ "
+    "endpoints) as this process's role, through the router only.")]
 
 
 def _fault_args(faults: Path | None, **flags: object) -> list[str]:
@@ -261,6 +299,7 @@ def _fault_args(faults: Path | None, **flags: object) -> list[str]:
 @app.command()
 def up(
     topology: opt.TopologyOpt = "line4",
+    batch: BatchOpt = 4,
     rig: Annotated[str, typer.Option("--rig", help="'sim' (embedded simulated rig) or 'rospo' "
                                      "(the real platform, see --rig-config).")] = "sim",
     sim: Annotated[str, typer.Option("--sim", help="Simulated rig profile: 'ideal' (no "
@@ -309,13 +348,13 @@ def up(
     topo = opt.topology(topology)
     opt.estimator_config(estimator, rate, consensus)
     if restart not in ("never", "on-failure"):
-        raise ValueError(f"--restart must be 'never' or 'on-failure', got {restart!r}")
+        raise opt.UsageError(f"--restart must be 'never' or 'on-failure', got {restart!r}")
     if rig not in ("sim", "rospo"):
-        raise ValueError(f"--rig must be 'sim' or 'rospo', got {rig!r}")
+        raise opt.UsageError(f"--rig must be 'sim' or 'rospo', got {rig!r}")
     if sim not in ("ideal", "rospo"):
-        raise ValueError(f"--sim must be 'ideal' or 'rospo', got {sim!r}")
+        raise opt.UsageError(f"--sim must be 'ideal' or 'rospo', got {sim!r}")
     if rig == "rospo" and rig_config is None:
-        raise ValueError("--rig rospo needs --rig-config (e.g. deploy/rig/emulated.toml)")
+        raise opt.UsageError("--rig rospo needs --rig-config (e.g. deploy/rig/emulated.toml)")
     validate_namespace(namespace)
     flags = {"delay": delay, "jitter": jitter, "distribution": distribution, "drop": drop,
              "burst": burst, "duplicate": duplicate}
@@ -328,7 +367,7 @@ def up(
         rig_config=rig_config, arm=arm, duration_s=seconds, rate_hz=rate, seed=seed,
         restart=restart, estimator=estimator, record=record, summary=summary, control=control,
         namespace=namespace, zenoh_config=zenoh_config, connect=tuple(connect or ()),
-        listen=listen, logs=logs))
+        listen=listen, logs=logs, batch_ticks=batch))
     raise typer.Exit(code)
 
 
@@ -355,6 +394,8 @@ def agent(
                                          "long without its messages.")] = "80ms",
     estimate_every: Annotated[int, typer.Option("--estimate-every", help="Publish the estimate "
                                                 "every N ticks (shares go every tick).")] = 5,
+    batch: BatchOpt = 1,
+    secure: SecureOpt = None,
 ) -> None:
     """One agent process (what `agents up` starts; run it by hand for multi-host set-ups)."""
     from agents.apps.agent_process import AgentOptions
@@ -362,15 +403,19 @@ def agent(
 
     topo = opt.topology(topology)
     if i not in topo.agents:
-        raise ValueError(f"agent {i} is not in topology {topo.name} (agents {list(topo.agents)})")
+        raise opt.UsageError(f"agent {i} is not in topology {topo.name} (agents {list(topo.agents)})")
     cfg = opt.estimator_config(estimator, rate, consensus)
     plan = opt.fault_plan(topo, seed, faults, delay=delay, jitter=jitter,
                           distribution=distribution, drop=drop, burst=burst,
                           duplicate=duplicate, reorder=reorder)
-    code = agent_main(AgentOptions(
-        agent=i, topology=topo, estimator=estimator, config=cfg, rate_hz=rate, namespace=namespace,
-        connect=tuple(connect or ()), zenoh_config=zenoh_config, plan=plan,
-        silence_s=opt.duration(silence, "--silence"), estimate_every=max(1, estimate_every)))
+    from transport.session import secure_config_file
+
+    with secure_config_file(secure, f"agent-{i}", connect, zenoh_config) as (zcfg, eps):
+        code = agent_main(AgentOptions(
+            agent=i, topology=topo, estimator=estimator, config=cfg, rate_hz=rate,
+            namespace=namespace, connect=eps, zenoh_config=zcfg, plan=plan,
+            silence_s=opt.duration(silence, "--silence"), estimate_every=max(1, estimate_every),
+            batch_ticks=batch))
     raise typer.Exit(code)
 
 
@@ -394,18 +439,23 @@ def hardware(
     connect: ConnectOpt = None,
     no_wait: Annotated[bool, typer.Option("--no-wait", help="Start ticking without waiting "
                                           "for the agents.")] = False,
+    batch: BatchOpt = 1,
+    secure: SecureOpt = None,
 ) -> None:
     """The hardware process alone: drives the rig and publishes measurements, truth, status."""
     from hardware.process import HardwareOptions
     from hardware.process import main as hardware_main
+    from transport.session import secure_config_file
 
     topo = opt.topology(topology)
-    code = hardware_main(HardwareOptions(
-        rig=rig, sim_profile=sim, rig_config=rig_config, arm=arm, agents=topo.agents,
-        rate_hz=rate, seed=seed,
-        duration_s=opt.duration(duration) if duration is not None else None,
-        namespace=namespace, connect=tuple(connect or ()), zenoh_config=zenoh_config,
-        control=control, wait_for_agents=not no_wait, wait_timeout_s=60.0))
+    with secure_config_file(secure, "hardware", connect, zenoh_config) as (zcfg, eps):
+        code = hardware_main(HardwareOptions(
+            rig=rig, sim_profile=sim, rig_config=rig_config, arm=arm, agents=topo.agents,
+            rate_hz=rate, seed=seed,
+            duration_s=opt.duration(duration) if duration is not None else None,
+            namespace=namespace, connect=eps, zenoh_config=zcfg,
+            control=control, wait_for_agents=not no_wait, wait_timeout_s=60.0,
+            batch_ticks=batch))
     raise typer.Exit(code)
 
 
@@ -417,6 +467,10 @@ def router(
     zenoh_config: ZenohConfigOpt = None,
     connect: ConnectOpt = None,
     namespace: NamespaceOpt = "rospo",
+    secure: Annotated[Path | None, typer.Option(
+        "--secure", help="Certificate directory of `agents certs make`: tls/ listeners only "
+        "(default tls/localhost:7447), mutual TLS, and access control by role within "
+        "--namespace.")] = None,
 ) -> None:
     """A Zenoh router alone (no zenohd needed), until Ctrl-C or SIGTERM: the fixed point of a
     multi-host run that hosts' agents and hardware connect to."""
@@ -425,8 +479,35 @@ def router(
 
     validate_namespace(namespace)
     code = run_router(RouterOptions(listen=tuple(listen or ()), zenoh_config=zenoh_config,
-                                    connect=tuple(connect or ()), namespace=namespace))
+                                    connect=tuple(connect or ()), namespace=namespace,
+                                    secure=secure))
     raise typer.Exit(code)
+
+
+certs_app = typer.Typer(help="Certificates for --secure runs (mutual TLS, access by role).",
+                        no_args_is_help=True)
+app.add_typer(certs_app, name="certs")
+
+
+@certs_app.command("make")
+def certs_make(
+    directory: Annotated[Path, typer.Argument(help="Directory to write ca.pem and "
+                                              "<role>.pem/.key into.")],
+    agents: Annotated[int, typer.Option("--agents", help="Number of agents (agent-1 … "
+                                        "agent-N).")] = 4,
+    host: Annotated[list[str] | None, typer.Option(
+        "--host", help="Name or IP address the router is reached by, put in its certificate "
+        "(repeatable; default: localhost, 127.0.0.1, rospo-odroid.local).")] = None,
+    days: Annotated[int, typer.Option("--days", help="Validity in days.")] = 825,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files.")] = False,
+) -> None:
+    """A private CA (ca.pem) and a key and certificate for each role — router, hardware,
+    supervisor, agent-1..N, observer — whose common name is the role."""
+    from agents.apps.certs import DEFAULT_ROUTER_HOSTS, make
+
+    written = make(directory, agents, tuple(host) if host else DEFAULT_ROUTER_HOSTS, days, force)
+    err_console.print(f"wrote {len(written)} files to {directory} (ca.key: keep it off the "
+                      "robots)")
 
 
 faults_app = typer.Typer(help="Change the network faults of a running experiment.",
@@ -456,6 +537,7 @@ def faults_set(
     namespace: NamespaceOpt = "rospo",
     zenoh_config: ZenohConfigOpt = None,
     connect: ConnectOpt = None,
+    secure: SecureOpt = None,
 ) -> None:
     """Change the faults of a running experiment: every running agent applies the change at
     once, answers with the rig time it took effect from (printed), or says why it refused it
@@ -469,9 +551,12 @@ def faults_set(
                                  duplicate=duplicate, reorder=reorder,
                                  agents=topo.agents if topo else None,
                                  edges=topo.edges if topo else None)
-    answers = send_fault_change(spec, namespace=namespace, connect=connect or None,
-                                zenoh_config=zenoh_config,
-                                timeout_s=opt.duration(timeout, "--timeout"))
+    from transport.session import secure_config_file
+
+    with secure_config_file(secure, "supervisor", connect, zenoh_config) as (zcfg, eps):
+        answers = send_fault_change(spec, namespace=namespace, connect=list(eps) or None,
+                                    zenoh_config=zcfg,
+                                    timeout_s=opt.duration(timeout, "--timeout"))
     refused = False
     for agent, ack in sorted(answers.items()):
         if ack is None:

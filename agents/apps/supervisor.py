@@ -63,6 +63,7 @@ class UpOptions:
     listen: str = "tcp/127.0.0.1:7447"
     logs: Path | None = None
     startup_timeout_s: float = 60.0
+    batch_ticks: int = 4
 
 
 class Supervisor:
@@ -80,7 +81,7 @@ class Supervisor:
     def _common(self) -> list[str]:
         o = self.opts
         args = ["--topology", o.topology_spec, "--rate", repr(o.rate_hz), "--seed", str(o.seed),
-                "--namespace", o.namespace]
+                "--namespace", o.namespace, "--batch", str(o.batch_ticks)]
         for ep in self._child_connect():
             args += ["--connect", ep]
         if o.zenoh_config is not None and not o.connect:
@@ -213,6 +214,7 @@ class Supervisor:
                 "seed": o.seed, "faults": o.plan.to_dict(), "rig": o.rig,
                 "sim": o.sim_profile, "estimator": o.estimator, "duration_s": o.duration_s,
                 "control": o.control, "namespace": o.namespace, "versions": versions,
+                "batch_ticks": o.batch_ticks,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv[1:]}
 
     async def run(self) -> int:
