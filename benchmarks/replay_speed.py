@@ -130,7 +130,7 @@ def main() -> None:
                         vel_noise_std=args.noise, seed=1)
     steps = len(run.ticks) * topo.n
     best = engine_rate(run.ticks, topo)
-    print(f"replay engine ({build}; estimators + in-process network, no I/O): "
+    print(f"replay engine ({build}; estimators in their agent runtimes, no I/O): "
           f"{steps / best:,.0f} agent-steps/s = {best / steps * 1e6:.1f} us per agent-step")
     if COMPILED:
         env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -143,7 +143,7 @@ def main() -> None:
     for label, _, _ in STAGES:
         print(f"  {label:42s} {costs.get(label, 0.0):6.2f} us")
     accounted = sum(costs.values())
-    print(f"  {'everything else (step glue, network, bookkeeping)':42s} "
+    print(f"  {'everything else (step glue, runtime, bookkeeping)':42s} "
           f"{max(best / steps * 1e6 - accounted, 0.0):6.2f} us")
     print(f"  {'total without probes':42s} {best / steps * 1e6:6.2f} us")
 
