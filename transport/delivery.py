@@ -76,6 +76,8 @@ class DeliveryQueue:
         tick) stay for the next call."""
         fifo, heap = self._fifo, self._heap
         out: list[tuple[int, object]] = []
+        if not heap and (not fifo or fifo[0][0] > t):
+            return out  # nothing due: the common case between two arrivals
         held: list[_Entry] = []
         while True:
             head = fifo[0] if fifo else None

@@ -155,8 +155,14 @@ class AgentRuntime:
             return False
         need = self.batch_first(self.held[0].meas.k) - 1
         arrived, down, alive = self.arrived_k, self.down, self.alive
-        return any(arrived.get(j, -1) < need for j in self.neighbours
-                   if j not in down and (j in arrived or j in alive))
+        for j in self.neighbours:  # a loop, not any(): this runs every tick of every agent
+            got = arrived.get(j)
+            if got is None:
+                if j in alive and j not in down:
+                    return True
+            elif got < need and j not in down:
+                return True
+        return False
 
     def behind(self) -> bool:
         """Whether a measurement of a later batch than the next one is already held (then the
