@@ -16,8 +16,8 @@ from hardware.rospo.config import (
     RigConfigError,
     load_rig_config,
     parse_rig_config,
-    rig_config_to_toml,
 )
+from hardware.rospo.config_toml import rig_config_to_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"

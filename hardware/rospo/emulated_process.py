@@ -23,7 +23,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from hardware.rospo.config import RigConfig, RigConfigError, load_rig_config, rig_config_to_toml
+from hardware.rospo.config import RigConfig, RigConfigError, load_rig_config
+from hardware.rospo.config_toml import rig_config_to_toml
 from hardware.rospo.truth_link import TruthDatagramError, decode_truth
 from hardware.sim.load import Truth
 

@@ -64,8 +64,8 @@ from hardware.rospo.config import (
     RigConfig,
     RigConfigError,
     load_rig_config,
-    rig_config_to_toml,
 )
+from hardware.rospo.config_toml import rig_config_to_toml
 from hardware.rospo.emulated_devices import (
     FlightCtrlModel,
     FlightCtrlModelConfig,
