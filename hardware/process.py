@@ -88,7 +88,8 @@ class HardwareOptions:
     Zenoh endpoints (empty: the local router); zenoh_config: a JSON5 file; control: closed loop
     (apply the agents' commands); wait_for_agents / wait_timeout_s: wait for every agent's
     liveliness token before the first tick, at most this long (s); batch_ticks: measurements
-    go out B ticks at a time, one sample per agent after ticks with k mod B = B-1.
+    and truth go out B ticks at a time, one sample per agent (and one of truth) after ticks with
+    k mod B = B-1.
     """
 
     rig: str = "sim"
@@ -226,6 +227,7 @@ class _Run:
         # References kept on self: Zenoh undeclares what gets garbage-collected.
         self.token = declare_alive(session, keys.alive_rig_key(ns))
         self.pending_meas: dict[int, list[dict[str, Any]]] = {a: [] for a in opts.agents}
+        self.pending_truth: list[dict[str, Any]] = []
         self.meas_pubs = {a: Publisher(session, keys.meas_key(ns, a), "meas")
                           for a in opts.agents}
         self.truth_pub = Publisher(session, keys.truth_key(ns), "truth")
@@ -372,8 +374,9 @@ class _Run:
                                    "vel": [m.vel[0], m.vel[1]], "tau": m.tau})
         if k % self.opts.batch_ticks == self.opts.batch_ticks - 1:
             self.publish_measurements()
+            self.publish_truth()
         if rig_tick.truth is not None:
-            self._put(self.truth_pub, {"v": 1, "k": k, "t": t, **rig_tick.truth})
+            self.pending_truth.append({"v": 1, "k": k, "t": t, **rig_tick.truth})
         self.last_k, self.last_t = k, t
         self.last_status = rig_tick.status
         fault = rig_tick.status.get("fault")
@@ -402,6 +405,18 @@ class _Run:
             except zenoh.ZError as exc:
                 self.publish_errors.add("meas: zenoh error", str(exc))
             msgs.clear()
+
+    def publish_truth(self) -> None:
+        """Send the pending ticks' truth (one sample per batch, like the measurements)."""
+        if not self.pending_truth:
+            return
+        try:
+            self.truth_pub.put_batch(self.pending_truth)
+        except codec.MessageError as exc:
+            self.publish_errors.add(f"truth: {exc.reason}")
+        except zenoh.ZError as exc:
+            self.publish_errors.add("truth: zenoh error", str(exc))
+        self.pending_truth = []
 
     def _put(self, pub: Publisher, msg: dict[str, Any]) -> None:
         try:
@@ -435,6 +450,7 @@ class _Run:
             self.failed = True
             log.error("stopping the rig failed: %s", exc, exc_info=log.isEnabledFor(logging.DEBUG))
         self.publish_measurements()  # a batch cut short by the stop
+        self.publish_truth()
         self.publish_status("stopped", reason)
         if self.duration_reached and reason == DURATION_REACHED and self.n_ticks is not None:
             self._put(self.stop_pub, {"v": 1, "k": self.n_ticks, "t": self.n_ticks * self.period,

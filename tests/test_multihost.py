@@ -99,8 +99,8 @@ def observe(endpoint: str, namespace: str, agents: list[int], config_file: str |
             busy = False
             while (sample := truth_sub.try_recv()) is not None:
                 busy = True
-                msg = codec.decode_or_count("truth", sample.payload.to_bytes(), rejects)
-                if msg is not None:
+                for msg in codec.decode_batch_or_count("truth", sample.payload.to_bytes(),
+                                                       rejects):
                     state.on_truth(msg)
             while (sample := est_sub.try_recv()) is not None:
                 busy = True

@@ -16,7 +16,7 @@ Rules shared by all kinds (unless a schema says otherwise):
 - keys the schema does not know are kept untouched (forward compatibility);
 - optional fields with a default are filled in on decode (``meas.tau`` = 0.0).
 
-Batches (version 2, for ``meas`` and ``share``: :data:`BATCH_KINDS`): ``{"v": 2, "batch":
+Batches (version 2, for ``meas``, ``share`` and ``truth``: :data:`BATCH_KINDS`): ``{"v": 2, "batch":
 [m1, m2, ...]}`` carries up to :data:`MAX_BATCH` version-1 messages of the kind, oldest first, so
 that a sender can put several ticks in one sample (a wake-up, a decode and a publish per batch,
 not per tick). :func:`decode_batch` reads both versions; a batch with one bad item is refused
@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 BATCH_VERSION = 2
-BATCH_KINDS = frozenset({"meas", "share"})
+BATCH_KINDS = frozenset({"meas", "share", "truth"})
 MAX_BATCH = 64
 MAX_PAYLOAD_BYTES = 64 * 1024
 # Nesting bound of free-form payload parts (fault specs): deep enough for any real spec,

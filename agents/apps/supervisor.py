@@ -169,8 +169,7 @@ class Supervisor:
 
         def decoded(kind: str, handler: Any) -> Any:
             def on(r: Received) -> None:
-                msg = codec.decode_or_count(kind, r.payload, self.rejects, r.key)
-                if msg is not None:
+                for msg in codec.decode_batch_or_count(kind, r.payload, self.rejects, r.key):
                     handler(r, msg)
             return on
 
