@@ -16,6 +16,8 @@ timeout up to whole milliseconds), so a small thread (:class:`hardware.ticker.Pe
 µs resolution until just before each deadline and wakes the loop with ``call_soon_threadsafe``;
 everything else runs on the loop. A tick whose messages leave more than half a period after its
 deadline is counted late; a loop that fell behind catches up tick by tick (k stays consecutive).
+With batches the simulated rig wakes once per batch, at its last tick's deadline, and computes
+the batch's ticks back to back.
 
 Stop — on a ``NS/ctl/stop`` message, SIGINT/SIGTERM, a backend failure, or when ``duration_s`` of
 rig time is reached: ``backend.stop(reason)`` first (actuators safe), then a last ``status`` with
@@ -204,6 +206,7 @@ class _Run:
         self.backend = backend
         self.loop = asyncio.get_running_loop()
         self.period = 1.0 / opts.rate_hz
+        self.wake_every = opts.batch_ticks if opts.rig == "sim" else 1
         self.status_every = max(1, round(opts.rate_hz / STATUS_RATE_HZ))
         self.n_ticks = (max(1, round(opts.duration_s * opts.rate_hz))
                         if opts.duration_s is not None else None)
@@ -335,8 +338,11 @@ class _Run:
         period = self.period
         lead = min(2e-4, period / 10.0)
         t0 = time.monotonic() + period
-        ticker = PeriodicThread(period, t0, self._wake_from_thread, lead_s=lead,
-                                name="hardware-ticker")
+        # The simulated rig has no devices to serve between batches: it wakes once per batch
+        # and computes its ticks back to back (their messages go out together anyway).
+        wake = self.wake_every
+        ticker = PeriodicThread(period * wake, t0 + (wake - 1) * period, self._wake_from_thread,
+                                lead_s=lead, name="hardware-ticker")
         ticker.start()
         k = 0
         try:
@@ -380,7 +386,9 @@ class _Run:
         self.last_k, self.last_t = k, t
         self.last_status = rig_tick.status
         fault = rig_tick.status.get("fault")
-        self.counts.record(time.monotonic() - deadline, 0.5 * self.period)
+        # Late: published more than half a period after the deadline of its wake-up's last tick.
+        wake_deadline = deadline + (self.wake_every - 1 - k % self.wake_every) * self.period
+        self.counts.record(time.monotonic() - wake_deadline, 0.5 * self.period)
         if k % self.status_every == 0:
             self.publish_status("running")
         if fault is not None and not self.failed:
