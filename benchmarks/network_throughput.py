@@ -1,9 +1,10 @@
-"""Messages per second through InProcessNetwork on line4, as the replay loop drives it.
+"""Messages per second through the receivers' delivery queues on line4, as replay drives them.
 
-Each tick: deliver() for every agent, then send() a share from every agent. Prints, for an ideal
-plan and for delay+jitter+loss: broadcasts/s, link messages/s (a broadcast on line4 crosses 1.5
-links on average) and microseconds per link message; then the cost of one scalar uniform draw
-from random.Random and from numpy's Generator (why LinkModel uses random.Random).
+Each tick: due() for every agent, then every agent's share arrive()s at each neighbour's queue.
+Prints, for an ideal plan and for delay+jitter+loss: broadcasts/s, link messages/s (a broadcast
+on line4 crosses 1.5 links on average) and microseconds per link message; then the cost of one
+scalar uniform draw from random.Random and from numpy's Generator (why LinkModel uses
+random.Random).
 
     python benchmarks/network_throughput.py [--ticks 50000]
 """
@@ -17,28 +18,29 @@ import timeit
 
 import numpy as np
 
+from transport.delivery import DeliveryQueue
 from transport.faults import FaultPlan, LinkFaults
-from transport.network import InProcessNetwork
 
-LINE4 = [(1, 2), (2, 3), (3, 4)]
+NEIGHBOURS = {1: (2,), 2: (1, 3), 3: (2, 4), 4: (3,)}
 TS = 0.002
 
 
 def run(plan: FaultPlan, ticks: int) -> tuple[float, int, int]:
     """Seconds spent, broadcasts sent and link messages judged for ``ticks`` replay ticks."""
-    net = InProcessNetwork(LINE4, plan)
-    agents = net.agents
+    queues = {a: DeliveryQueue(a, sources, plan) for a, sources in NEIGHBOURS.items()}
+    fan_out = {a: [queues[j] for j in sources] for a, sources in NEIGHBOURS.items()}
     share = {"v": 1, "k": 0, "t": 0.0, "omega": 0.0}
     start = time.perf_counter()
     for k in range(ticks):
         t = k * TS
-        for a in agents:
-            net.deliver(a, t)
-        for a in agents:
-            net.send(a, t, share)
+        for queue in queues.values():
+            queue.due(t, k)
+        for a, receivers in fan_out.items():
+            for queue in receivers:
+                queue.arrive(a, t, k, share)
     elapsed = time.perf_counter() - start
-    links = sum(s.sent for s in net.stats().values())
-    return elapsed, ticks * len(agents), links
+    links = sum(s.sent for q in queues.values() for s in q.stats().values())
+    return elapsed, ticks * len(queues), links
 
 
 def main() -> None:
@@ -57,7 +59,7 @@ def main() -> None:
             seed=1,
         ),
     }
-    print(f"InProcessNetwork on line4, {args.ticks} ticks (deliver + send for 4 agents per tick)")
+    print(f"delivery queues on line4, {args.ticks} ticks (due + arrive for 4 agents per tick)")
     for name, plan in plans.items():
         elapsed, broadcasts, links = run(plan, args.ticks)
         print(
