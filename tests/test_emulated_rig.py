@@ -24,7 +24,8 @@ from hardware.rospo import natnet, tk3
 from hardware.rospo.config import load_rig_config
 from hardware.rospo.emulated_rig import EmulatedRigError, rigid_bodies, start_emulated_rig
 from hardware.rospo.esc import EscDriver
-from hardware.rospo.mocap import MocapClient, RigidBodyFrame
+from hardware.rospo.mocap import MocapClient
+from hardware.rospo.mocap_frames import RigidBodyFrame
 from hardware.rospo.servo import ServoDriver
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -22,8 +22,8 @@ from hardware.rospo.mocap import (
     MocapConfig,
     MocapConfigError,
     MocapError,
-    RigidBodyFrame,
 )
+from hardware.rospo.mocap_frames import RigidBodyFrame
 
 HOST = "127.0.0.1"
 BODIES = {1: "platform", 2: "turret 1", 3: "turret 2"}

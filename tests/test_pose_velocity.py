@@ -23,7 +23,7 @@ from hardware.pose_velocity import (
     yaw_from_quaternion,
 )
 from hardware.rospo.emulated_motive import z_up_to_y_up
-from hardware.rospo.mocap import rigid_body_frame
+from hardware.rospo.mocap_frames import rigid_body_frame
 from hardware.rospo.natnet import FrameOfData, parse_packet
 
 DATA = Path(__file__).parent / "data" / "natnet"  # tests/data/README.md

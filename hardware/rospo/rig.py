@@ -89,7 +89,8 @@ from hardware.rospo.excitation import (
     pushing_sense,
     sideways,
 )
-from hardware.rospo.mocap import MocapClient, MocapError, RigidBodyFrame
+from hardware.rospo.mocap import MocapClient, MocapError
+from hardware.rospo.mocap_frames import RigidBodyFrame
 from hardware.rospo.natnet import ModelDefinitions
 from hardware.rospo.servo import ServoDriver, ServoLinkError
 
