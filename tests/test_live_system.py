@@ -80,6 +80,7 @@ def test_up_end_to_end_and_replay_of_the_recording(tmp_path: Path) -> None:
     s = json.loads(summary.read_text())
     assert set(s["agents"]) == {"1", "2", "3", "4"}
     assert any(stop["reason"] == "duration reached" for stop in s["stops"])
+    assert isinstance(s["overloaded"], list)  # names the processes that did not keep up
     for a, entry in s["agents"].items():
         assert entry["error"]["omega"] < 0.01, (a, entry["error"])
         peak = entry["error_max_last_5s"]  # the last tick is inside the window

@@ -300,6 +300,9 @@ def _fault_args(faults: Path | None, **flags: object) -> list[str]:
 def up(
     topology: opt.TopologyOpt = "line4",
     batch: BatchOpt = 4,
+    require_on_time: Annotated[bool, typer.Option(
+        "--require-on-time", help="Exit with status 1 when the machine did not keep up (more "
+        "than 5 % of a process's ticks late; the summary's 'overloaded' says which).")] = False,
     rig: Annotated[str, typer.Option("--rig", help="'sim' (embedded simulated rig) or 'rospo' "
                                      "(the real platform, see --rig-config).")] = "sim",
     sim: Annotated[str, typer.Option("--sim", help="Simulated rig profile: 'ideal' (no "
@@ -367,7 +370,7 @@ def up(
         rig_config=rig_config, arm=arm, duration_s=seconds, rate_hz=rate, seed=seed,
         restart=restart, estimator=estimator, record=record, summary=summary, control=control,
         namespace=namespace, zenoh_config=zenoh_config, connect=tuple(connect or ()),
-        listen=listen, logs=logs, batch_ticks=batch))
+        listen=listen, logs=logs, batch_ticks=batch, require_on_time=require_on_time))
     raise typer.Exit(code)
 
 

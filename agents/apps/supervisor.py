@@ -24,7 +24,7 @@ from typing import Any
 from agents.apps.console import err_console
 from agents.apps.live_table import live_table
 from agents.formats.run_state import RunState
-from agents.formats.summary import write_summary
+from agents.formats.summary import overload, write_summary
 from hardware.processes import ManagedProcess, cli_argv, describe_exit, stop_all
 from topologies import Topology
 from transport import codec, keys
@@ -64,6 +64,7 @@ class UpOptions:
     logs: Path | None = None
     startup_timeout_s: float = 60.0
     batch_ticks: int = 4
+    require_on_time: bool = False
 
 
 class Supervisor:
@@ -76,6 +77,7 @@ class Supervisor:
         self.rejects = codec.RejectCounter("supervisor")
         self._subs: list[Any] = []
         self._interrupts = 0
+        self.overloaded: list[str] = []
 
     # -- children --------------------------------------------------------------------------------
     def _common(self) -> list[str]:
@@ -249,6 +251,7 @@ class Supervisor:
                 await stop_all(list(self.children.values()))
                 await asyncio.sleep(0.05)  # last health reports still in flight
                 summary = self.summary()
+                summary["overloaded"] = self.overloaded = overload(summary)
                 if o.summary is not None:
                     write_summary(o.summary, summary)
                 if recording is not None:
@@ -257,6 +260,8 @@ class Supervisor:
                 for sub in self._subs:
                     sub.close()
         self._print_end()
+        if self.overloaded and o.require_on_time:
+            return 1
         return 1 if self.failed else 0
 
     async def _wait_for_start(self, started: float) -> None:
@@ -353,6 +358,10 @@ class Supervisor:
         lines = [f"stopped: {self.stop_reason}"]
         if self.failed:
             lines.append("failed: " + "; ".join(self.failed))
+        if self.overloaded:
+            lines.append("overloaded (the machine did not keep up; estimates are late): "
+                         + "; ".join(self.overloaded)
+                         + (" — --require-on-time: exit 1" if self.opts.require_on_time else ""))
         if self.opts.record:
             lines.append(f"recording: {self.opts.record}")
         if self.opts.summary:

@@ -59,6 +59,28 @@ def offline_summary(result: ReplayResult, config: Mapping[str, Any], process: st
             "stops": [{"t": result.duration_s, "process": process, "reason": "end of input"}]}
 
 
+OVERLOAD_LATE_FRACTION = 0.05
+"""A process with more than this share of its ticks late did not keep up."""
+
+
+def overload(summary: Mapping[str, Any]) -> list[str]:
+    """Why a live run's summary says the host did not keep up, one phrase per process (empty:
+    it kept up): more than OVERLOAD_LATE_FRACTION of its ticks late (an agent: later than a
+    batch period after the measurement was published; the rig: later than half a period)."""
+    found = []
+    for agent, entry in sorted((summary.get("agents") or {}).items()):
+        ticks, late = entry.get("ticks") or 0, entry.get("late_ticks") or 0
+        if ticks and late / ticks > OVERLOAD_LATE_FRACTION:
+            worst = (entry.get("latency_ms") or {}).get("max")
+            found.append(f"agent {agent}: {100 * late / ticks:.0f} % of ticks late"
+                         + (f", worst {worst:.0f} ms" if worst is not None else ""))
+    rig = summary.get("rig") or {}
+    ticks, late = rig.get("ticks") or 0, rig.get("late_ticks") or 0
+    if ticks and late / ticks > OVERLOAD_LATE_FRACTION:
+        found.append(f"rig: {100 * late / ticks:.0f} % of ticks late")
+    return found
+
+
 def write_summary(path: Path, summary: Mapping[str, Any]) -> None:
     """Write atomically (temp file + rename), so a reader never sees half a summary."""
     data = json.dumps(clean(dict(summary, summary_version=SUMMARY_VERSION)), indent=1)
