@@ -328,3 +328,34 @@ def test_stage_11_viscous_friction_is_identified() -> None:
             v[c] += TS * (f[c] + beta * v[c]) / m
     assert reg.mass == pytest.approx(m, rel=1e-3)
     assert reg.theta[1] * reg.mass == pytest.approx(beta, rel=1e-2)
+
+
+@pytest.mark.parametrize("dt", [0.002, 0.02, 0.05, 0.2])
+def test_the_rate_tracker_stays_stable_however_far_apart_its_samples_are(dt: float) -> None:
+    """Stage 6's α-β tracker on ω(t) = sin t sampled every dt: it follows within a bound that
+    grows with dt, never diverges (with the gains uncapped, dt ≥ 32 ms made it unstable)."""
+    from agents.estimator.omega import RateTracker
+
+    tracker = RateTracker(5.0, 0.8)
+    worst = 0.0
+    t = 0.0
+    while t < 20.0:
+        tracker.update(t, math.sin(t))
+        if t > 5.0:
+            worst = max(worst, abs(tracker.at(t + dt) - math.sin(t + dt)))
+        t += dt
+    assert worst < 0.05 + 2 * dt
+
+
+def test_the_rate_tracker_holds_after_its_samples_stop_and_restarts_after_a_gap() -> None:
+    from agents.estimator.omega import EXTRAPOLATE_S, GAP_RESET_S, RateTracker
+
+    tracker = RateTracker(5.0, 0.8)
+    for k in range(2000):
+        tracker.update(k * 0.002, 0.5 * k * 0.002)  # ω ramping at 0.5 rad/s²
+    last = 1999 * 0.002
+    held = tracker.at(last + EXTRAPOLATE_S)
+    assert tracker.at(last + 100.0) == held  # no extrapolation for ever
+    assert held == pytest.approx(0.5 * (last + EXTRAPOLATE_S), abs=0.01)
+    tracker.update(last + GAP_RESET_S + 1.0, 3.0)
+    assert tracker.at(last + GAP_RESET_S + 1.0) == 3.0 and tracker.accel == 0.0
