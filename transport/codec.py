@@ -490,16 +490,21 @@ def decode(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]
         validator = _VALIDATORS[kind]
     except KeyError:
         raise MessageError(f"unknown kind {kind!r}") from None
+    msg = _unpack(payload)
+    validator(msg, True)
+    return msg
+
+
+def _unpack(payload: bytes | bytearray | memoryview) -> Any:
+    """msgpack bytes of at most MAX_PAYLOAD_BYTES unpacked, or MessageError."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError("payload too large")
     try:
-        msg = _unpackb(payload, raw=False)
+        return _unpackb(payload, raw=False)
     except Exception:
         # msgpack raises a zoo of types (ExtraData, FormatError, StackError,
         # UnicodeDecodeError, ValueError for non-str map keys...): all mean "not our bytes".
         raise MessageError("bad msgpack") from None
-    validator(msg, True)
-    return msg
 
 
 def decode_batch(kind: str, payload: bytes | bytearray | memoryview) -> list[dict[str, Any]]:
@@ -509,12 +514,7 @@ def decode_batch(kind: str, payload: bytes | bytearray | memoryview) -> list[dic
     if kind not in BATCH_KINDS:
         return [decode(kind, payload)]
     validator = _VALIDATORS[kind]
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise MessageError("payload too large")
-    try:
-        msg = _unpackb(payload, raw=False)
-    except Exception:
-        raise MessageError("bad msgpack") from None
+    msg = _unpack(payload)
     if msg.__class__ is dict and msg.get("v") == BATCH_VERSION:
         items = msg.get("batch")
         if items.__class__ is not list or not 1 <= len(items) <= MAX_BATCH:
