@@ -406,29 +406,22 @@ class _Run:
             wall = time.time()
             for m in msgs:
                 m["wall"] = wall
-            try:
-                self.meas_pubs[agent].put_batch(msgs)
-            except codec.MessageError as exc:
-                self.publish_errors.add(f"meas: {exc.reason}")
-            except zenoh.ZError as exc:
-                self.publish_errors.add("meas: zenoh error", str(exc))
+            self._send(self.meas_pubs[agent], msgs)
             msgs.clear()
 
     def publish_truth(self) -> None:
         """Send the pending ticks' truth (one sample per batch, like the measurements)."""
-        if not self.pending_truth:
-            return
-        try:
-            self.truth_pub.put_batch(self.pending_truth)
-        except codec.MessageError as exc:
-            self.publish_errors.add(f"truth: {exc.reason}")
-        except zenoh.ZError as exc:
-            self.publish_errors.add("truth: zenoh error", str(exc))
-        self.pending_truth = []
+        if self.pending_truth:
+            self._send(self.truth_pub, self.pending_truth)
+            self.pending_truth = []
 
     def _put(self, pub: Publisher, msg: dict[str, Any]) -> None:
+        self._send(pub, [msg])
+
+    def _send(self, pub: Publisher, msgs: list[dict[str, Any]]) -> None:
+        """Publish (a batch where the kind has them); an error is counted, not fatal."""
         try:
-            pub.put(msg)
+            pub.put_batch(msgs)
         except codec.MessageError as exc:
             self.publish_errors.add(f"{pub.kind}: {exc.reason}")
         except zenoh.ZError as exc:

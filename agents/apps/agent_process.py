@@ -240,9 +240,10 @@ class AgentNode:
         # Latency: from the rig's publication of the measurement to ours of the share, every
         # tick (the estimate goes out with it, or on every `estimate_every`-th tick).
         lat = None
+        late = False
         if wall is not None:
             lat = time.time() - wall
-            self.runtime.latency_observed(lat)
+            late = self.runtime.latency_observed(lat)
         now = time.monotonic()
         health = now - self.last_health >= self.opts.health_period_s
         if not health and meas.k % self.opts.estimate_every:
@@ -250,7 +251,7 @@ class AgentNode:
         out = estimate_to_wire(est)
         if lat is not None:
             out["lat_ms"] = lat * 1e3
-            out["late"] = lat > self.runtime.ts * self.opts.batch_ticks
+            out["late"] = late
         if health:
             self.last_health = now
             out["health"] = self.health()

@@ -194,11 +194,14 @@ class AgentRuntime:
         self.ticks += 1
         return self.estimator.step(meas, inbox)  # type: ignore[arg-type]
 
-    def latency_observed(self, seconds: float) -> None:
-        """The driver measured rig publication → our step for the last tick. Late: more than a
-        batch period (a batch's ticks are stepped one after the other once it arrived)."""
+    def latency_observed(self, seconds: float) -> bool:
+        """The driver measured rig publication → our step for the last tick; whether it was
+        late: more than a batch period (a batch's ticks are stepped one after the other once it
+        arrived)."""
         self.latency.add(seconds)
-        self.late_ticks += seconds > self.ts * self.options.batch_ticks
+        late = seconds > self.ts * self.options.batch_ticks
+        self.late_ticks += late
+        return late
 
     # -- edges ----------------------------------------------------------------------------------
     def _drop(self, j: int, why: str, detail: str) -> None:
