@@ -386,9 +386,10 @@ class _Run:
         self.last_k, self.last_t = k, t
         self.last_status = rig_tick.status
         fault = rig_tick.status.get("fault")
-        # Late: published more than half a period after the deadline of its wake-up's last tick.
+        # Late: published more than half a wake-up period (one tick, or a batch for the
+        # simulated rig, whose ticks are computed back to back) after its wake-up's deadline.
         wake_deadline = deadline + (self.wake_every - 1 - k % self.wake_every) * self.period
-        self.counts.record(time.monotonic() - wake_deadline, 0.5 * self.period)
+        self.counts.record(time.monotonic() - wake_deadline, 0.5 * self.period * self.wake_every)
         if k % self.status_every == 0:
             self.publish_status("running")
         if fault is not None and not self.failed:

@@ -66,7 +66,8 @@ OVERLOAD_LATE_FRACTION = 0.05
 def overload(summary: Mapping[str, Any]) -> list[str]:
     """Why a live run's summary says the host did not keep up, one phrase per process (empty:
     it kept up): more than OVERLOAD_LATE_FRACTION of its ticks late (an agent: later than a
-    batch period after the measurement was published; the rig: later than half a period)."""
+    batch period after the measurement was published; the rig: later than half of its wake-up
+    period, a tick or, simulated, a batch)."""
     found = []
     for agent, entry in sorted((summary.get("agents") or {}).items()):
         ticks, late = entry.get("ticks") or 0, entry.get("late_ticks") or 0
