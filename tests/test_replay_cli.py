@@ -44,7 +44,8 @@ def test_replay_writes_estimates_and_a_summary(dataset: tuple[Path, Path], tmp_p
     assert done.returncode == 0, done.stderr
     rows = list(csv.DictReader(est.open()))
     assert list(rows[0]) == ["t", "agent", "omega", "zx", "zy", "zcx", "zcy", "J", "m", "vcx",
-                             "vcy", "fmx", "fmy", "eta"]
+                             "vcy", "fmx", "fmy", "eta",  # the contract's, then the extensions
+                             "viscous", "coulomb", "rot_viscous", "rot_coulomb"]
     assert len(rows) == 12000
     assert rows[0]["omega"] == ""  # not yet estimated at t = 0: an empty cell
     assert rows[-1]["omega"] != "" and rows[-1]["zx"] != ""

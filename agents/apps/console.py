@@ -43,6 +43,16 @@ def _vec(v: tuple[float, float] | None) -> str:
     return "-" if v is None else f"({v[0]:.4f}, {v[1]:.4f})"
 
 
+def friction_cell(e: Estimate) -> str:
+    """"β, K_c | b, K_ω" (N·s/m, N | N·m·s/rad, N·m; docs/friction.md), "-" where not known."""
+    return (f"{_fmt(e.viscous, 3)}, {_fmt(e.coulomb, 3)} | "
+            f"{_fmt(e.rot_viscous, 3)}, {_fmt(e.rot_coulomb, 3)}")
+
+
+def _has_friction(e: Estimate) -> bool:
+    return any(x is not None for x in (e.viscous, e.coulomb, e.rot_viscous, e.rot_coulomb))
+
+
 def estimates_table(final: Mapping[int, Estimate], windows: Mapping[int, ErrorWindow] | None,
                     window_s: float, title: str,
                     last_errors: Mapping[int, Mapping[str, float | None] | None] | None = None
@@ -52,9 +62,12 @@ def estimates_table(final: Mapping[int, Estimate], windows: Mapping[int, ErrorWi
     table = Table(title=title, title_justify="left")
     for col in ("agent", "phase", "ω rad/s", "ẑ_i m", "ẑ_C m", "J kg·m²", "m kg", "v_C m/s"):
         table.add_column(col, justify="right")
+    friction = any(_has_friction(e) for e in final.values())
+    if friction:
+        table.add_column("friction β, K_c | b, K_ω", justify="right")
     for i, e in sorted(final.items()):
         table.add_row(str(i), e.phase, _fmt(e.omega), _vec(e.z), _vec(e.z_c), _fmt(e.J),
-                      _fmt(e.m), _vec(e.v_c))
+                      _fmt(e.m), _vec(e.v_c), *((friction_cell(e),) if friction else ()))
     if windows:
         table.add_section()
         for i, w in sorted(windows.items()):

@@ -301,6 +301,7 @@ class AgentEstimator:
         if v_c is not None:
             lag.record_tick(k, t, rate_now, v_c)
         m = lag.mass_estimate()
+        beta, k_c, b, k_w = lag.friction_estimate()
 
         mean = lag.mean
         relay = ledger.relay() if k % cfg.ledger_relay_every == cfg.ledger_relay_every - 1 else ()
@@ -311,7 +312,8 @@ class AgentEstimator:
             z=self.z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c,
             f_mean=(mean[0] / self.n, mean[1] / self.n) if mean is not None else None,
             eta=mean[2] if mean is not None and centroid_ok else None,
-            d={j: self.edges[j].d for j in self.neighbours}, phase=self._phase(m, lag.observer))
+            d={j: self.edges[j].d for j in self.neighbours}, phase=self._phase(m, lag.observer),
+            viscous=beta, coulomb=k_c, rot_viscous=b, rot_coulomb=k_w)
         return share, estimate
 
     def _receive_records(self, ledger: Ledger, inbox: Sequence[Share]) -> bool:
@@ -381,6 +383,11 @@ class AgentEstimator:
         v_c = com_velocity(meas.vel, omega_hat, z, z_c) \
             if z_c is not None and omega_hat is not None else None  # stage 10
         m = self._mass_at_tick(v_c, f_total, dt)
+        frac = self.cfg.friction_report_frac
+        b, k_w = self.observer.rot_friction(frac) \
+            if self.observer is not None and self._observer_reported else (None, None)
+        beta, k_c = self.mass.lin_friction(frac) \
+            if self.mass is not None and m is not None else (None, None)
         self.k, self.t = k, t
         share = Share(sender=self.i, k=k, t=t, vel=meas.vel, deg=len(self.neighbours), zij=raw,
                       z=self.z, consensus=cons.states(), omega=omega_hat, ready=self.ready_hops,
@@ -389,7 +396,8 @@ class AgentEstimator:
             agent=self.i, k=k, t=t, omega=omega_hat,
             z=self.z if centroid_ok else None, z_c=z_c, J=J, m=m, v_c=v_c,
             f_mean=(mean[0], mean[1]), eta=eta_total if centroid_ok else None,
-            d={j: self.edges[j].d for j in self.neighbours}, phase=self._phase(m, self.observer))
+            d={j: self.edges[j].d for j in self.neighbours}, phase=self._phase(m, self.observer),
+            viscous=beta, coulomb=k_c, rot_viscous=b, rot_coulomb=k_w)
         return share, estimate
 
     def _set_rotation(self, t: float, dt: float) -> None:

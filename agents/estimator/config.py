@@ -88,6 +88,19 @@ class EstimatorConfig:
       mass_period_s  block length of the regression (sums over a block are exact).
       mass_min_s     regression time before m is reported.
 
+    Stages 9 and 11: friction of the load (`friction`, docs/friction.md)
+      "on"      (default) m v̇_C = f̃ - β v_C - K_c s(v_C), J ω̇ = τ_C - b ω - K_ω s(ω): stage 9's
+                Kalman observer gets the states b/J, K_ω/J, stage 11 the unknowns β/m, K_c/m; the
+                estimates of β, K_c, b, K_ω are reported once identifiable. On a frictionless load
+                they converge to 0 and cost nothing measurable (README's accuracy table).
+      "off"     the frictionless model of the thesis (and of this estimator before issue 14).
+      friction_v_smooth  v_s (m/s) of the smooth sign s(v) = tanh(‖v‖/v_s) v/‖v‖.
+      friction_w_smooth  ω_s (rad/s) of s(ω) = tanh(ω/ω_s).
+      friction_report_frac  a friction coefficient is reported once its standard deviation times
+                         the rms speed (viscous) or times 1 (Coulomb) is at most this fraction of
+                         the rms applied force (torque about C): below, the motion has not told
+                         the terms apart and the coefficient is None.
+
     Stages 5, 7-8: team quantities (`team`)
       "ledger"   (default) every agent floods its running sums of (f_i, η_i) and its edge vectors
                  at block boundaries (ledger.py): f̃, η̃ are exact team sums over past intervals and
@@ -177,6 +190,11 @@ class EstimatorConfig:
 
     mass_friction: str = "none"
 
+    friction: str = "on"
+    friction_v_smooth: float = 0.005
+    friction_w_smooth: float = 0.01
+    friction_report_frac: float = 0.05
+
     def __post_init__(self) -> None:
         choices = {
             "edge_method": ("arc", "thesis"),
@@ -186,6 +204,7 @@ class EstimatorConfig:
             "mass_friction": ("none", "viscous", "coulomb"),
             "consensus": ("first-order", "balanced", "pi"),
             "team": ("ledger", "consensus"),
+            "friction": ("on", "off"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -197,6 +216,8 @@ class EstimatorConfig:
             raise ValueError("estimator ledger block, window and relay period must be at least 1")
         if self.ts <= 0:
             raise ValueError("estimator ts must be positive")
+        if self.friction_v_smooth <= 0 or self.friction_w_smooth <= 0:
+            raise ValueError("estimator friction_v_smooth and friction_w_smooth must be positive")
 
     def with_rate(self, rate_hz: float) -> EstimatorConfig:
         return replace(self, ts=1.0 / rate_hz)
@@ -226,6 +247,7 @@ THESIS = EstimatorConfig(
     consensus="first-order",
     consensus_order=1,
     centroid_balance=False,
+    friction="off",
 )
 
 PRESETS: dict[str, EstimatorConfig] = {"default": DEFAULT, "thesis": THESIS}

@@ -6,8 +6,9 @@
   `Δv_f(k) = (Ts/m) f̃_f(k)` still holds exactly while the velocity noise is attenuated (docs/algorithm.md
   stage 11: "pass both sides through the same low-pass filter, then RLS"). Least squares for
   θ = (1/m [, β_v/m [, K/m]]) with the noise on the velocity side only, so the estimate is not biased
-  towards zero by the noise. Friction terms (experimental, `mass_friction`; docs/algorithm.md,
-  friction): `m v̇_C = f̃ + β_v v_C - K v_C/‖v_C‖` (viscous β_v ≤ 0, isotropic Coulomb K ≥ 0).
+  towards zero by the noise. Friction terms (`friction = "on"`, docs/friction.md; or the older
+  experimental `mass_friction`): `m v̇_C = f̃ + β_v v_C - K s(v_C)` (viscous β_v = -β ≤ 0,
+  isotropic Coulomb K ≥ 0; s the smooth sign tanh(‖v‖/v_s) v/‖v‖, or v/‖v‖ with mass_friction).
 * `DifferencedMassRegression` (preset "thesis", eqs. 5.16-5.17): `v_C(t) = θ1 v_C(t-1) +
   θ2 f_mean(t-1)`, RLS with S(0) = I, m = n Ts / θ2. Kept for comparison: under velocity noise the
   regressor v_C(t-1) is noisy and m comes out badly biased.
@@ -39,10 +40,19 @@ class MassRegression:
     def mass(self) -> float | None:
         raise NotImplementedError
 
+    def lin_friction(self, report_frac: float) -> tuple[float | None, float | None]:
+        """(β̂ N·s/m, K̂_c N) of m v̇_C = f̃ - β v_C - K_c s(v_C), each None while not identifiable
+        (docs/friction.md) or not modelled."""
+        return None, None
+
 
 def new_mass_regression(cfg: EstimatorConfig, n_agents: int) -> MassRegression:
     """The regression `cfg.mass_method` for a team of n_agents."""
     if cfg.mass_method == "filtered":
+        if cfg.friction == "on":  # viscous + smooth Coulomb (docs/friction.md)
+            return FilteredMassRegression(tau_s=cfg.mass_filter_tau_s, friction="coulomb",
+                                          period_s=cfg.mass_period_s,
+                                          v_smooth=cfg.friction_v_smooth)
         return FilteredMassRegression(tau_s=cfg.mass_filter_tau_s, friction=cfg.mass_friction,
                                       period_s=cfg.mass_period_s)
     return DifferencedMassRegression(n_agents=n_agents)
@@ -51,10 +61,18 @@ def new_mass_regression(cfg: EstimatorConfig, n_agents: int) -> MassRegression:
 class FilteredMassRegression(MassRegression):
     """The filtered regression, run on blocks of `period_s` (`mass_period_s`, 20 ms; the sums over
     a block are exact: Δv over the block = (1/m) ∫ f̃ dt), so its cost per tick is a few
-    additions. friction: "none", or (experimental) "viscous" | "coulomb"."""
+    additions. friction: "none", "viscous" | "coulomb"; with v_smooth > 0 (m/s) the Coulomb
+    regressor is the smooth sign -s(v_C) = -tanh(‖v_C‖/v_s) v_C/‖v_C‖, else the sign
+    -v_C/‖v_C‖ above 1 mm/s. θ = (1/m, β_v/m, K_c/m) with β_v = -β (docs/friction.md)."""
 
-    def __init__(self, *, tau_s: float, friction: str, period_s: float) -> None:
+    def __init__(self, *, tau_s: float, friction: str, period_s: float,
+                 v_smooth: float = 0.0) -> None:
         self.tau_s = tau_s
+        self.v_smooth = v_smooth
+        # Excitation scales for the friction report: Σ ‖f̄‖² T (N²·s), Σ ‖v̄‖² T (m²/s), Σ T.
+        self._sum_f2 = self._sum_v2 = self._sum_t = 0.0
+        self._fric_cache: tuple[int, float, tuple[float | None, float | None]] = (
+            -1, 0.0, (None, None))
         self.p = {"none": 1, "viscous": 2, "coulomb": 3}[friction]
         self.period_s = period_s
         self._v_start: Vec2 | None = None
@@ -88,7 +106,12 @@ class FilteredMassRegression(MassRegression):
             blk[1][1] += 0.5 * dt * (vp[1] + v_c[1])
         if self.p >= 3:
             speed = math.hypot(vp[0], vp[1])
-            if speed > 1e-3:
+            if self.v_smooth > 0.0:
+                if speed > 0.0:
+                    g = dt * math.tanh(speed / self.v_smooth) / speed
+                    blk[0][2] -= g * vp[0]
+                    blk[1][2] -= g * vp[1]
+            elif speed > 1e-3:
                 blk[0][2] -= dt * vp[0] / speed
                 blk[1][2] -= dt * vp[1] / speed
         self._block_t += dt
@@ -110,6 +133,11 @@ class FilteredMassRegression(MassRegression):
         alpha = math.exp(-T / self.tau_s)
         N, b = self._N, self._b
         v0 = self._v_start or v_end
+        if self.p >= 2 and T > 0.0:
+            blk = self._block
+            self._sum_f2 += (blk[0][0] * blk[0][0] + blk[1][0] * blk[1][0]) / T
+            self._sum_v2 += (blk[0][1] * blk[0][1] + blk[1][1] * blk[1][1]) / T
+            self._sum_t += T
         for c in (0, 1):
             a = v_end[c] - v0[c]
             af = self._af[c] = alpha * self._af[c] + (1.0 - alpha) * a
@@ -128,13 +156,57 @@ class FilteredMassRegression(MassRegression):
         self.elapsed += T
         self._block_t = 0.0
         self._v_start = v_end
-        self.theta = _solve_small(N, b)
+        if self.p == 1:
+            self.theta = _solve_small(N, b)
+        else:  # a relative ridge of 1e-9 on the friction unknowns: a motion that cannot tell
+            # them apart (constant speed) leaves 1/m determined instead of N singular
+            Nr = [row[:] for row in N]
+            for j in range(1, self.p):
+                Nr[j][j] *= 1.0 + 1e-9
+            self.theta = _solve_small(Nr, b)
 
     @property
     def mass(self) -> float | None:
         if not self.theta or self.theta[0] <= 0.0:
             return None
         return 1.0 / self.theta[0]
+
+    def lin_friction(self, report_frac: float) -> tuple[float | None, float | None]:
+        """(β̂ = -θ̂1/θ̂0 N·s/m, K̂_c = θ̂2/θ̂0 N) — None for a term not modelled, or while not
+        identifiable: its standard error (residual variance × N⁻¹, delta method), times the rms
+        of v̄_C for β, is above `report_frac` of the rms of f̄ (block means; docs/friction.md)."""
+        th = self.theta
+        if th is None or self.p < 2 or th[0] <= 0.0 or self._count <= self.p or self._sum_t <= 0:
+            return None, None
+        if self._fric_cache[0] == self._count and self._fric_cache[1] == report_frac:
+            return self._fric_cache[2]
+        N, b = self._N, self._b
+        rss = max(self._aa - sum(t * bi for t, bi in zip(th, b)), 0.0)
+        sigma2 = rss / (self._count - self.p)
+        cols: list[list[float]] = []
+        for j in range(self.p):
+            e = [0.0] * self.p
+            e[j] = 1.0
+            sol = _solve_small(N, e)
+            if sol is None:
+                return None, None
+            cols.append(sol)
+        f_rms = math.sqrt(self._sum_f2 / self._sum_t)
+        v_rms = math.sqrt(self._sum_v2 / self._sum_t)
+        out: list[float | None] = []
+        for idx, sign, scale in ((1, -1.0, v_rms), (2, 1.0, 1.0)):
+            if idx >= self.p:
+                out.append(None)
+                continue
+            value = th[idx] / th[0]
+            # var(θi/θ0) ≈ (C_ii - 2 v C_i0 + v² C_00) / θ0², C = σ² N⁻¹
+            var = sigma2 * (cols[idx][idx] - 2.0 * value * cols[idx][0]
+                            + value * value * cols[0][0]) / (th[0] * th[0])
+            std = math.sqrt(max(var, 0.0))
+            out.append(sign * value if std * scale <= report_frac * f_rms else None)
+        result = (out[0], out[1])
+        self._fric_cache = (self._count, report_frac, result)
+        return result
 
     @property
     def mass_rel_std(self) -> float | None:

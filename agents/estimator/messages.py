@@ -103,6 +103,9 @@ class Estimate:
     omega rad/s; z = ẑ_i = p_i - p_G (m); z_c = ẑ_C = p_G - p_C (m); J kg·m²; m kg; v_c m/s;
     f_mean N; eta N·m (η̃ = n · mean η_i); d: signed edge lengths d_ij (m) per neighbour;
     phase: "kinematic" → "centroid" → "dynamic" → "complete".
+    Friction of m v̇_C = f̃ - β v_C - K_c s(v_C), J ω̇ = τ_C - b ω - K_ω s(ω) (docs/friction.md),
+    None until identifiable or with friction "off": viscous β N·s/m, coulomb K_c N,
+    rot_viscous b N·m·s/rad, rot_coulomb K_ω N·m.
     """
 
     agent: int
@@ -118,11 +121,16 @@ class Estimate:
     eta: float | None
     d: dict[int, float | None]
     phase: str
+    viscous: float | None = None
+    coulomb: float | None = None
+    rot_viscous: float | None = None
+    rot_coulomb: float | None = None
 
     def __init__(self, agent: int, k: int, t: float, omega: float | None, z: Vec2 | None,
                  z_c: Vec2 | None, J: float | None, m: float | None, v_c: Vec2 | None,
                  f_mean: Vec2 | None, eta: float | None, d: dict[int, float | None],
-                 phase: str) -> None:
+                 phase: str, viscous: float | None = None, coulomb: float | None = None,
+                 rot_viscous: float | None = None, rot_coulomb: float | None = None) -> None:
         self.agent = agent
         self.k = k
         self.t = t
@@ -136,3 +144,7 @@ class Estimate:
         self.eta = eta
         self.d = d
         self.phase = phase
+        self.viscous = viscous
+        self.coulomb = coulomb
+        self.rot_viscous = rot_viscous
+        self.rot_coulomb = rot_coulomb

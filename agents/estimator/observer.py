@@ -37,6 +37,11 @@ linear in ξ with time-varying coefficients:
   Measurement (`correct`): y = H ξ + v with H = [0, 0, 1, 0], y the block's mean per-edge ω
   sample (rad/s, stage 6 before the tracker), R = σ²/count with σ = `obs_meas_std` (rad/s).
   K = P Hᵀ / (H P Hᵀ + R), ξ ← ξ + K (y - ξ3), P ← P - K H P.
+
+  With friction (`friction = "on"`, docs/friction.md): J ω̇ = τ_C - b ω - K_ω s(ω),
+  s(ω) = tanh(ω/ω_s), adds ξ5 = b/J (1/s) and ξ6 = K_ω/J (rad/s²), constants, to the state;
+  ξ̇3 gains -ξ5 ω̄ - ξ6 s(ω̄) with ω̄ = ξ̂3 taken as known over each step (pseudo-linear), i.e.
+  F[3,5] = -ω̄ Δ, F[3,6] = -s(ω̄) Δ. b = ξ̂5/ξ̂4 (N·m·s/rad), K_ω = ξ̂6/ξ̂4 (N·m).
 * `ThesisCoMObserver` (preset "thesis"): eq. 5.10 in ξ = (x1 x4, x2 x4, x3, x4/k) with fixed k_e
   and k, integrated by backward Euler as in the thesis's Simulink set-up. Its Lyapunov function
   V = ½‖e‖² has V̇ = -k_e e3² exactly.
@@ -84,6 +89,11 @@ class CoMObserver:
     def inv_inertia(self) -> float:
         raise NotImplementedError
 
+    def rot_friction(self, report_frac: float) -> tuple[float | None, float | None]:
+        """(b̂ N·m·s/rad, K̂_ω N·m) of J ω̇ = τ_C - b ω - K_ω s(ω), each None while not
+        identifiable (docs/friction.md) or not modelled."""
+        return None, None
+
     def _xi12(self) -> Vec2:
         raise NotImplementedError
 
@@ -101,10 +111,12 @@ class CoMObserver:
 
 
 def new_observer(cfg: EstimatorConfig, omega0: float) -> CoMObserver:
-    """The observer `cfg.observer`, started at ω = omega0 (rad/s)."""
+    """The observer `cfg.observer`, started at ω = omega0 (rad/s); the Kalman one with the
+    rotational friction states when `cfg.friction` is "on" (docs/friction.md)."""
     if cfg.observer == "kalman":
         return KalmanCoMObserver(omega0=omega0, j_init=cfg.j_init, meas_std=cfg.obs_meas_std,
-                                 omega_q=cfg.obs_omega_q, period_s=cfg.obs_period_s)
+                                 omega_q=cfg.obs_omega_q, period_s=cfg.obs_period_s,
+                                 friction=cfg.friction == "on", w_smooth=cfg.friction_w_smooth)
     return ThesisCoMObserver(omega0=omega0, j_init=cfg.j_init, ke=cfg.observer_ke,
                              k=cfg.observer_k)
 
@@ -114,17 +126,24 @@ class KalmanCoMObserver(CoMObserver):
     ξ4 1/(kg·m²)."""
 
     def __init__(self, *, omega0: float, j_init: float, meas_std: float, omega_q: float,
-                 period_s: float) -> None:
+                 period_s: float, friction: bool = False, w_smooth: float = 0.01) -> None:
         self.period_s = period_s
         self._blk_t = self._blk_y = self._blk_ty = self._blk_rot = 0.0
         self._blk_n = 0
         self._blk_u = [0.0, 0.0, 0.0]
-        self.x = [0.0, 0.0, omega0, 1.0 / j_init]
-        p0 = [100.0, 100.0, meas_std * meas_std, 100.0]
-        self.P = [[p0[i] if i == j else 0.0 for j in range(4)] for i in range(4)]
+        # With friction: ξ5 = b/J (1/s), ξ6 = K_ω/J (rad/s²), diffuse priors around 0.
+        self.friction = friction
+        self.w_smooth = w_smooth
+        self.p = 6 if friction else 4
+        self.x = [0.0, 0.0, omega0, 1.0 / j_init] + ([0.0, 0.0] if friction else [])
+        p0 = [100.0, 100.0, meas_std * meas_std, 100.0] + ([100.0, 100.0] if friction else [])
+        n = self.p
+        self.P = [[p0[i] if i == j else 0.0 for j in range(n)] for i in range(n)]
         self.r = meas_std * meas_std
         self.omega_q = omega_q
         self.elapsed = 0.0
+        # Excitation scales for the friction report: Σ ω² dt, Σ τ̂_C² dt (N·m)², Σ dt.
+        self._sum_w2 = self._sum_tau2 = self._sum_t = 0.0
 
     def step(self, y_meas: float | None, y_rot: float, u: tuple[float, float, float],
              dt: float) -> None:
@@ -159,21 +178,26 @@ class KalmanCoMObserver(CoMObserver):
     def correct(self, y_meas: float, r: float) -> None:
         """Measurement update with H = [0, 0, 1, 0]: ω measured (rad/s) at the state's time, of
         variance r ((rad/s)²)."""
-        P, x = self.P, self.x
+        P, x, n = self.P, self.x, self.p
         s = P[2][2] + r
         nu = y_meas - x[2]
-        k = [P[i][2] / s for i in range(4)]
+        k = [P[i][2] / s for i in range(n)]
         p2 = list(P[2])
-        for i in range(4):
+        for i in range(n):
             x[i] += k[i] * nu
             ki = k[i]
             row = P[i]
-            for j in range(4):
+            for j in range(n):
                 row[j] -= ki * p2[j]
 
     def predict(self, y_rot: float, u: tuple[float, float, float], dt: float) -> None:
         """ξ ← F ξ, P ← F P Fᵀ + Q over dt (s), with ω = y_rot in the rotation and the inputs
-        u = (f̃x, f̃y, η̃) held over the interval (zero-order hold)."""
+        u = (f̃x, f̃y, η̃) held over the interval (zero-order hold). With friction, row 3 also
+        has -ω̄ Δ and -s(ω̄) Δ in the columns of ξ5 = b/J and ξ6 = K_ω/J, ω̄ = ξ̂3 (pseudo-linear:
+        the rate is the filter's own, delay-free estimate; docs/friction.md)."""
+        if self.friction:
+            self._predict_friction(y_rot, u, dt)
+            return
         u1, u2, u3 = u
         h = 0.5 * dt * dt
         c = 1.0 - y_rot * y_rot * h
@@ -201,6 +225,63 @@ class KalmanCoMObserver(CoMObserver):
         P[2][2] += self.omega_q * dt
         self.elapsed += dt
 
+    def _predict_friction(self, y_rot: float, u: tuple[float, float, float], dt: float) -> None:
+        """`predict` for the 6-state model ξ = (z_C/J, ω, 1/J, b/J, K_ω/J):
+        ω̇ = ξ1 u2 - ξ2 u1 + ξ4 u3 - ξ5 ω - ξ6 s(ω), s(ω) = tanh(ω/ω_s) (rad/s²)."""
+        u1, u2, u3 = u
+        h = 0.5 * dt * dt
+        c = 1.0 - y_rot * y_rot * h
+        sn = y_rot * dt
+        x = self.x
+        w = x[2]
+        p20 = u2 * dt - u1 * y_rot * h
+        p21 = -u1 * dt - u2 * y_rot * h
+        p23 = u3 * dt
+        p24 = -w * dt
+        p25 = -math.tanh(w / self.w_smooth) * dt
+        x0, x1 = x[0], x[1]
+        if dt > 0.0 and x[3] > _X4_MIN:
+            tau = (x0 * u2 - x1 * u1) / x[3] + u3
+            self._sum_tau2 += tau * tau * dt
+            self._sum_w2 += w * w * dt
+            self._sum_t += dt
+        x[2] += p20 * x0 + p21 * x1 + p23 * x[3] + p24 * x[4] + p25 * x[5]
+        x[0] = c * x0 - sn * x1
+        x[1] = sn * x0 + c * x1
+        P = self.P
+        r0, r1, r2, r3, r4, r5 = P
+        new2 = [p20 * a + p21 * b + d + p23 * e + p24 * g + p25 * q
+                for a, b, d, e, g, q in zip(r0, r1, r2, r3, r4, r5)]
+        P[0] = [c * a - sn * b for a, b in zip(r0, r1)]
+        P[1] = [sn * a + c * b for a, b in zip(r0, r1)]
+        P[2] = new2
+        for row in P:
+            a, b = row[0], row[1]
+            row[0] = c * a - sn * b
+            row[1] = sn * a + c * b
+            row[2] = p20 * a + p21 * b + row[2] + p23 * row[3] + p24 * row[4] + p25 * row[5]
+        P[2][2] += self.omega_q * dt
+        self.elapsed += dt
+
+    def rot_friction(self, report_frac: float) -> tuple[float | None, float | None]:
+        """(b̂ = ξ̂5/ξ̂4 N·m·s/rad, K̂_ω = ξ̂6/ξ̂4 N·m), each reported once identifiable: its
+        standard deviation (delta method on P), times the rms rate for b, is at most
+        `report_frac` of the rms torque about C applied so far (docs/friction.md)."""
+        if not self.friction or self._sum_t <= 0.0:
+            return None, None
+        x, P = self.x, self.P
+        inv_j = self.inv_inertia
+        tau_rms = math.sqrt(self._sum_tau2 / self._sum_t)
+        w_rms = math.sqrt(self._sum_w2 / self._sum_t)
+        out: list[float | None] = []
+        for idx, scale in ((4, w_rms), (5, 1.0)):
+            value = x[idx] / inv_j
+            # var(ξi/ξ4) ≈ (P_ii - 2 v P_i4 + v² P_44) / ξ4²
+            var = (P[idx][idx] - 2.0 * value * P[idx][3] + value * value * P[3][3]) / (inv_j * inv_j)
+            std = math.sqrt(max(var, 0.0))
+            out.append(value if std * scale <= report_frac * tau_rms else None)
+        return out[0], out[1]
+
     def bridge_gap(self, angle: float, omega: float) -> None:
         """Cross a stretch whose inputs are unknown (a partition): z_C/J turns with the body by
         `angle` (rad, from the agent's own ω̂), the parameters keep what they learnt, and ω restarts
@@ -213,7 +294,7 @@ class KalmanCoMObserver(CoMObserver):
         P[0], P[1] = ([c * a - s * b for a, b in zip(P[0], P[1])],
                       [s * a + c * b for a, b in zip(P[0], P[1])])
         x[2] = omega
-        for j in range(4):
+        for j in range(self.p):
             P[2][j] = P[j][2] = 0.0
         P[2][2] = 10.0 * self.r
         self._blk_t = self._blk_y = self._blk_ty = self._blk_rot = 0.0

@@ -19,6 +19,9 @@ from hardware.sim.load import Truth
 MEAS_COLUMNS = ("t", "agent", "fx", "fy", "vx", "vy")
 EST_COLUMNS = ("t", "agent", "omega", "zx", "zy", "zcx", "zcy", "J", "m", "vcx", "vcy",
                "fmx", "fmy", "eta")
+# Appended after the contract's columns (old readers unaffected): the friction estimates of
+# docs/friction.md — viscous β N·s/m, Coulomb K_c N, rotational b N·m·s/rad, K_ω N·m.
+EST_EXTRA_COLUMNS = ("viscous", "coulomb", "rot_viscous", "rot_coulomb")
 
 
 class DataError(ValueError):
@@ -156,15 +159,16 @@ def estimate_line(e: Estimate) -> str:
         c(e.J), c(e.m),
         *((c(vc[0]), c(vc[1])) if vc else ("", "")),
         *((c(fm[0]), c(fm[1])) if fm else ("", "")),
-        c(e.eta))) + "\n"
+        c(e.eta), c(e.viscous), c(e.coulomb), c(e.rot_viscous), c(e.rot_coulomb))) + "\n"
 
 
 class EstimateWriter:
-    """Streams estimate rows (`t,agent,omega,zx,zy,zcx,zcy,J,m,vcx,vcy,fmx,fmy,eta`)."""
+    """Streams estimate rows (`t,agent,omega,zx,zy,zcx,zcy,J,m,vcx,vcy,fmx,fmy,eta`, then
+    `viscous,coulomb,rot_viscous,rot_coulomb`)."""
 
     def __init__(self, fh: IO[str]) -> None:
         self._fh = fh
-        fh.write(",".join(EST_COLUMNS) + "\n")
+        fh.write(",".join(EST_COLUMNS + EST_EXTRA_COLUMNS) + "\n")
 
     def write(self, e: Estimate) -> None:
         self._fh.write(estimate_line(e))

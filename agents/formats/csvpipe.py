@@ -117,7 +117,8 @@ class BackgroundEstimateWriter:
 
     def write(self, e: Estimate) -> None:
         self._batch.append((e.agent, e.k, e.t, e.omega, e.z, e.z_c, e.J, e.m, e.v_c, e.f_mean,
-                            e.eta, {}, e.phase))
+                            e.eta, {}, e.phase, e.viscous, e.coulomb, e.rot_viscous,
+                            e.rot_coulomb))
         if len(self._batch) >= BATCH_ROWS:
             self._tx.send(self._batch)
             self._batch = []

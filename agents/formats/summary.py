@@ -21,9 +21,16 @@ def estimate_dict(e: Estimate) -> dict[str, Any]:
     def vec(v: tuple[float, float] | None) -> list[float] | None:
         return None if v is None else [v[0], v[1]]
 
-    return {"omega": e.omega, "z": vec(e.z), "z_c": vec(e.z_c), "J": e.J, "m": e.m,
-            "v_c": vec(e.v_c), "f_mean": vec(e.f_mean), "eta": e.eta, "phase": e.phase,
-            "d": {str(j): d for j, d in e.d.items()}}
+    out: dict[str, Any] = {
+        "omega": e.omega, "z": vec(e.z), "z_c": vec(e.z_c), "J": e.J, "m": e.m,
+        "v_c": vec(e.v_c), "f_mean": vec(e.f_mean), "eta": e.eta, "phase": e.phase,
+        "d": {str(j): d for j, d in e.d.items()}}
+    # Friction estimates (docs/friction.md), present once identifiable, as on the wire.
+    for name, value in (("viscous", e.viscous), ("coulomb", e.coulomb),
+                        ("rot_viscous", e.rot_viscous), ("rot_coulomb", e.rot_coulomb)):
+        if value is not None:
+            out[name] = value
+    return out
 
 
 def clean(x: Any) -> Any:

@@ -113,9 +113,20 @@ def estimate_to_wire(e: Estimate) -> dict[str, Any]:
     def vec(v: tuple[float, float] | None) -> list[float] | None:
         return None if v is None else [v[0], v[1]]
 
-    return {"v": 1, "k": e.k, "t": e.t, "omega": e.omega, "z": vec(e.z), "z_c": vec(e.z_c),
-            "J": e.J, "m": e.m, "v_c": vec(e.v_c), "f_mean": vec(e.f_mean), "eta": e.eta,
-            "d": {str(j): d for j, d in e.d.items()}, "phase": e.phase}
+    msg: dict[str, Any] = {
+        "v": 1, "k": e.k, "t": e.t, "omega": e.omega, "z": vec(e.z), "z_c": vec(e.z_c),
+        "J": e.J, "m": e.m, "v_c": vec(e.v_c), "f_mean": vec(e.f_mean), "eta": e.eta,
+        "d": {str(j): d for j, d in e.d.items()}, "phase": e.phase}
+    # Friction estimates: optional fields, only once estimated (old readers ignore them).
+    if e.viscous is not None:
+        msg["viscous"] = e.viscous
+    if e.coulomb is not None:
+        msg["coulomb"] = e.coulomb
+    if e.rot_viscous is not None:
+        msg["rot_viscous"] = e.rot_viscous
+    if e.rot_coulomb is not None:
+        msg["rot_coulomb"] = e.rot_coulomb
+    return msg
 
 
 def estimate_from_wire(agent: int, msg: Mapping[str, Any]) -> Estimate:
@@ -124,4 +135,6 @@ def estimate_from_wire(agent: int, msg: Mapping[str, Any]) -> Estimate:
                     m=msg.get("m"), v_c=_vec(msg.get("v_c")), f_mean=_vec(msg.get("f_mean")),
                     eta=msg.get("eta"),
                     d={int(j): d for j, d in (msg.get("d") or {}).items()},
-                    phase=msg.get("phase", ""))
+                    phase=msg.get("phase", ""), viscous=msg.get("viscous"),
+                    coulomb=msg.get("coulomb"), rot_viscous=msg.get("rot_viscous"),
+                    rot_coulomb=msg.get("rot_coulomb"))
