@@ -18,6 +18,11 @@ certificate and to write, with agent 3's, what only others may write. The router
 the secured router's rules are also tested on loopback, without namespaces (those tests run
 everywhere).
 
+The same split is also started the way an operator does it — `agents up --run hardware,1,2
+--listen` on odroid, `agents up --run 3,4 --connect` on lab1, `agents watch` on lab2 (plain,
+secured, and with an outage) — and, on loopback, two supervisors and a watcher, and
+`agents up --secure` alone.
+
 The namespace tests are skipped unless root with `ip netns` working. No netem on this kernel:
 the outage is a link taken down (`ip link set ... down`), which is what a pulled cable or a
 Wi-Fi drop looks like to TCP; delays and loss would use the project's own fault model
@@ -31,6 +36,7 @@ import datetime
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -639,6 +645,295 @@ def test_secure_split_run_keeps_strangers_and_impostors_out(hosts: Hosts) -> Non
         assert all(f"agent {a}: applied" in changed.stderr for a in (1, 2, 3, 4)), changed.stderr
     except AssertionError as exc:
         raise AssertionError(f"{exc}\n{diagnose()}") from None
+
+
+# -- `agents up --run` split over supervisors, `agents watch`, `agents up --secure` ---------------
+SPLIT_DURATION = "20s"  # rig time; the ideal targets are met after ~12 s (test above)
+
+
+def _agents(*args: str) -> list[str]:
+    return ["-m", "agents", *args]
+
+
+def _ideal_moments(record: Path, ns: str, agents: list[int]
+                   ) -> tuple[list[float], list[tuple[int, float]], dict[str, Any]]:
+    """Replay a recording into the supervisor's RunState (as `agents watch` saw the run): the
+    rig times at which every agent's latest estimate had ω, ẑ_i and every edge length within
+    the ideal targets at once; (receive time ns, rig time) of the truth, to place wall-clock
+    events on rig time; and the last state, for a failure's message."""
+    from agents.formats.recording import read_recording
+    from agents.formats.run_state import RunState
+    from agents.runtime.targets import NOISE_FREE_TARGETS as T
+    from transport import keys
+
+    state = RunState(tuple(agents))
+    ok: dict[int, bool] = {}
+    last: dict[str, Any] = {}
+    moments: list[float] = []
+    clock: list[tuple[int, float]] = []
+    for topic, rx_ns, msg in read_recording(record):
+        try:
+            kind, agent = keys.parse_key(ns, topic)
+        except keys.KeyExprError:
+            continue
+        if kind == "truth":
+            state.on_truth(msg)
+            clock.append((rx_ns, msg["t"]))
+        elif kind == "estimate" and agent is not None and not msg.get("final"):
+            state.on_estimate(agent, msg)
+            err = state.errors_finite(agent) or {}
+            edges = edge_errors(state, agent)
+            last[str(agent)] = {"t": msg["t"], "errors": err, "edges": edges}
+            ok[agent] = (all(err.get(q) is not None and err[q] <= T[q] for q in ("omega", "z"))
+                         and bool(edges)
+                         and all(e is not None and e <= T["z"] for e in edges.values()))
+            # every agent's latest estimate within the targets, and recent (a host cut off
+            # publishes nothing: its last estimate from before must not count)
+            if len(ok) == len(agents) and all(ok.values()) and all(
+                    entry["t"] >= msg["t"] - 0.5 for entry in last.values()):
+                moments.append(msg["t"])
+    return moments, clock, last
+
+
+def _check_split_summaries(here: dict[str, Any], there: dict[str, Any],
+                           watched: dict[str, Any]) -> None:
+    """Each supervisor sums up its own agents; the watcher the whole team; all saw the end."""
+    assert sorted(here["agents"]) == ["1", "2"] and here["config"]["run"] == ["hardware", "1",
+                                                                               "2"]
+    assert sorted(there["agents"]) == ["3", "4"] and there["config"]["run"] == ["3", "4"]
+    assert sorted(watched["agents"]) == ["1", "2", "3", "4"]
+    for s in (here, there):
+        assert s["failed"] == [], s["failed"]
+        assert any(stop["reason"] == "duration reached" for stop in s["stops"]), s["stops"]
+    assert "duration reached" in watched["stopped"], watched["stopped"]
+    assert all(e["restarts"] == 0 for e in (*here["agents"].values(),
+                                             *there["agents"].values()))
+
+
+def test_up_run_bad_input_is_one_line() -> None:
+    for args in (["--run", ""], ["--run", "1,,2"], ["--run", "1,9"], ["--run", "2,2"],
+                 ["--run", "hardware,HARDWARE"], ["--run", "1", "--listen", "tcp/0.0.0.0:1",
+                                                  "--connect", "tcp/127.0.0.1:1"]):
+        done = subprocess.run([sys.executable, "-m", "agents", "up", *args],
+                              capture_output=True, text=True, timeout=30)
+        assert done.returncode == 2, (args, done.stderr)
+        assert done.stderr.startswith("agents: error: --run") and done.stderr.count("\n") == 1, \
+            (args, done.stderr)
+
+
+def test_split_up_over_two_supervisors_and_watch_on_loopback(tmp_path: Path) -> None:
+    """`agents up --run hardware,1,2` (the router), `agents up --run 3,4 --connect` and
+    `agents watch` on loopback, with the deploy files of deploy/README.md: one run, each
+    supervisor its own processes and summary."""
+    from transport.session import free_tcp_port
+
+    deploy = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+    lab, odroid = ["--zenoh-config", str(deploy / "split-lab.json5")], \
+        ["--zenoh-config", str(deploy / "split-odroid.json5")]
+
+    ns = f"lr{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    common = ["--topology", "line4", "--namespace", ns]
+    env = {**os.environ, "ROSPO_LOG": "INFO"}
+
+    def start(name: str, *args: str) -> subprocess.Popen:
+        log = (tmp_path / f"{name}.log").open("w")
+        return subprocess.Popen([sys.executable, *_agents(*args)], stdout=log, stderr=log,
+                                env=env, start_new_session=True)
+
+    procs = {
+        # the lab machine's supervisor first: it waits for the router, then for the team
+        "there": start("there", "up", "--run", "3,4", "--connect", f"tcp/127.0.0.1:{port}",
+                       *common, *lab, "--summary", str(tmp_path / "there.json")),
+        "here": start("here", "up", "--run", "hardware,1,2", "--listen",
+                      f"tcp/127.0.0.1:{port}", "--duration", "8s", *common, *odroid,
+                      "--summary", str(tmp_path / "here.json")),
+    }
+    procs["watch"] = start("watch", "watch", "--connect", f"tcp/127.0.0.1:{port}", *common,
+                           *lab, "--record", str(tmp_path / "run.mcap"),
+                           "--summary", str(tmp_path / "watch.json"))
+    try:
+        for name, proc in procs.items():
+            assert proc.wait(120) == 0, f"{name}: " + (tmp_path / f"{name}.log").read_text()[-3000:]
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                _signal_group(proc, signal.SIGKILL)
+                proc.wait(10)
+    read = {n: json.loads((tmp_path / f"{n}.json").read_text()) for n in ("here", "there",
+                                                                          "watch")}
+    _check_split_summaries(read["here"], read["there"], read["watch"])
+    # every agent's estimates reached the watcher (accuracy: the namespace tests, 20 s runs)
+    for a, entry in read["watch"]["agents"].items():
+        assert entry["error"] and entry["error"]["omega"] is not None, (a, entry)
+    # The watcher's recording: every agent's keys and the rig's, and the run's batch.
+    from agents.formats.recording import read_config, read_metadata, read_recording
+
+    topics = {topic for topic, _, _ in read_recording(tmp_path / "run.mcap")}
+    assert {f"{ns}/rig/meas/1", f"{ns}/rig/truth", f"{ns}/rig/status", f"{ns}/ctl/stop",
+            *(f"{ns}/agent/{a}/estimate" for a in (1, 2, 3, 4))} <= topics, topics
+    config = read_config(tmp_path / "run.mcap")
+    assert config["batch_ticks"] == "4" and config["recorded_by"] == "agents watch", config
+    assert "rospo.summary" in read_metadata(tmp_path / "run.mcap")
+    replayed = subprocess.run([sys.executable, *_agents("replay", str(tmp_path / "run.mcap"))],
+                              capture_output=True, text=True, timeout=120)
+    assert replayed.returncode == 0, replayed.stderr[-2000:]
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
+def test_secure_up_on_loopback(tmp_path: Path) -> None:
+    """`agents up --secure`: the router on tls/ only, every child a TLS client with its role's
+    certificate; the run goes as an unsecured one, and a process without a certificate cannot
+    join it."""
+    from agents.apps.certs import make
+    from transport.session import free_tcp_port
+
+    certs = tmp_path / "certs"
+    make(certs, 4, ("localhost", "127.0.0.1"))
+    ns = f"su{uuid.uuid4().hex[:6]}"
+    port = free_tcp_port()
+    summary = tmp_path / "run.json"
+    proc = subprocess.Popen(
+        [sys.executable, *_agents("up", "--secure", str(certs), "--listen",
+                                  f"tls/localhost:{port}", "--namespace", ns, "--duration", "8s",
+                                  "--summary", str(summary), "--logs", str(tmp_path / "logs"))],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        from transport.session import open_session, peer_config, wait_for_router
+
+        time.sleep(1.0)
+        # plain TCP to the TLS port: never a router
+        with open_session(peer_config([f"tcp/127.0.0.1:{port}"])) as stranger:
+            assert not wait_for_router(stranger, 2.0)
+        _out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, err[-3000:]
+    s = json.loads(summary.read_text())
+    assert s["config"]["secure"] is True and s["failed"] == []
+    assert any(stop["reason"] == "duration reached" for stop in s["stops"]), s["stops"]
+    for a, entry in s["agents"].items():
+        assert entry["error"]["omega"] < 0.01, (a, entry["error"])
+
+
+@pytest.mark.parametrize("secure", [False, pytest.param(True, marks=pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="needs openssl"))], ids=["tcp", "secure"])
+def test_split_up_run_over_namespaces_with_watch_meets_targets(hosts: Hosts,
+                                                                secure: bool) -> None:
+    """The same split with the commands an operator types: `agents up --run hardware,1,2
+    --listen` on odroid, `agents up --run 3,4 --connect` on lab1, `agents watch` on lab2 —
+    no hand-started processes and no Zenoh file (what the split needs is `--run`'s defaults)."""
+    ns = f"mu{hosts.suffix}"
+    proto = "tls" if secure else "tcp"
+    router_ep = f"{proto}/{HOSTS['odroid']}:{PORT}"
+    common = ["--topology", "line4", "--namespace", ns]
+    if secure:
+        from agents.apps.certs import make
+
+        # the odroid's own children reach its router as tls/localhost: the router's
+        # certificate must name both
+        make(hosts.tmp / "certs", 4, (HOSTS["odroid"], "localhost"))
+        common += ["--secure", str(hosts.tmp / "certs")]
+    out = {n: hosts.tmp / f"{n}.json" for n in ("here", "there", "watch")}
+    record = hosts.tmp / "run.mcap"
+    procs = {
+        "here": hosts.start("here", "odroid", *_agents(
+            "up", "--run", "hardware,1,2", "--listen", f"{proto}/0.0.0.0:{PORT}",
+            "--duration", SPLIT_DURATION, *common, "--summary", str(out["here"]),
+            "--logs", str(hosts.tmp / "logs-odroid"))),
+        "there": hosts.start("there", "lab1", *_agents(
+            "up", "--run", "3,4", "--connect", router_ep, *common,
+            "--summary", str(out["there"]), "--logs", str(hosts.tmp / "logs-lab1"))),
+        "watch": hosts.start("watch", "lab2", *_agents(
+            "watch", "--connect", router_ep, *common, "--record", str(record),
+            "--summary", str(out["watch"]))),
+    }
+    try:
+        for name, proc in procs.items():
+            try:
+                code = proc.wait(150)
+            except subprocess.TimeoutExpired:
+                code = None
+            assert code == 0, f"{name} ended with {code}: {hosts.log(name)[-3000:]}"
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\n" + "; ".join(
+            f"{n}: {hosts.log(n)[-800:]!r}" for n in procs)) from None
+    read = {n: json.loads(p.read_text()) for n, p in out.items()}
+    _check_split_summaries(read["here"], read["there"], read["watch"])
+    assert read["watch"]["config"]["secure"] is secure
+    # As the hand-started split's test: after 12 s of rig time, the ideal targets.
+    moments, _clock, last = _ideal_moments(record, ns, [1, 2, 3, 4])
+    assert any(t >= 12.0 for t in moments), f"never within the ideal targets after 12 s: {last}"
+    for a, entry in read["watch"]["agents"].items():
+        assert entry["error"]["omega"] < 0.01, (a, entry["error"])  # as test_live_system
+
+
+def test_split_up_run_survives_a_host_outage(hosts: Hosts) -> None:
+    """`agents up --run` on odroid and lab1 with the deploy files (lease 2 s), `agents watch`
+    on lab2; lab1's cable pulled for 3 s in the middle of a 30 s run. From the watcher's
+    recording: agent 2 drops its edge to 3 during the outage and has it back after; lab1's
+    supervisor rides it out (no failure); the run ends within the ideal targets."""
+    ns = f"mo{hosts.suffix}"
+    router_ep = f"tcp/{HOSTS['odroid']}:{PORT}"
+    deploy = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+    common = ["--topology", "line4", "--namespace", ns]
+    out = {n: hosts.tmp / f"{n}.json" for n in ("here", "there", "watch")}
+    record = hosts.tmp / "run.mcap"
+    procs = {
+        "here": hosts.start("here", "odroid", *_agents(
+            "up", "--run", "hardware,1,2", "--listen", f"tcp/0.0.0.0:{PORT}", "--duration",
+            "30s", *common, "--zenoh-config", str(deploy / "split-odroid.json5"),
+            "--summary", str(out["here"]))),
+        "there": hosts.start("there", "lab1", *_agents(
+            "up", "--run", "3,4", "--connect", router_ep, *common,
+            "--zenoh-config", str(deploy / "split-lab.json5"), "--summary", str(out["there"]))),
+        "watch": hosts.start("watch", "lab2", *_agents(
+            "watch", "--connect", router_ep, *common, "--zenoh-config",
+            str(deploy / "split-lab.json5"), "--record", str(record),
+            "--summary", str(out["watch"]))),
+    }
+    try:
+        # wait (bounded) until the run has ticked for a while, from the watcher's log
+        deadline = time.monotonic() + 90
+        while max((float(t) for t in re.findall(r"t=(\d+\.\d)s", hosts.log("watch"))),
+                  default=0.0) < 8.0:
+            assert time.monotonic() < deadline, "the run did not get going"
+            assert all(p.poll() is None for p in procs.values()), "a command ended early"
+            time.sleep(0.2)
+        hosts.link("lab1", up=False)
+        down_at = time.time_ns()
+        time.sleep(OUTAGE_S)
+        hosts.link("lab1", up=True)
+        up_at = time.time_ns()
+        for name, proc in procs.items():
+            try:
+                code = proc.wait(150)
+            except subprocess.TimeoutExpired:
+                code = None
+            assert code == 0, f"{name} ended with {code}: {hosts.log(name)[-3000:]}"
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\n" + "; ".join(
+            f"{n}: {hosts.log(n)[-800:]!r}" for n in procs)) from None
+    read = {n: json.loads(p.read_text()) for n, p in out.items()}
+    _check_split_summaries(read["here"], read["there"], read["watch"])
+    # agent 2's view of its edge to 3, from its health reports as recorded (receive time)
+    from agents.formats.recording import read_recording
+
+    seen: list[tuple[int, bool | None]] = []
+    for topic, rx_ns, msg in read_recording(record):
+        if topic == f"{ns}/agent/2/estimate" and "health" in msg:
+            seen.append((rx_ns, msg["health"]["neighbours"].get("3", {}).get("up")))
+    during = [up for t, up in seen if down_at + 0.5e9 < t < up_at]
+    after = [up for t, up in seen if t > up_at]
+    assert False in during, f"agent 2 kept its edge to 3 during the outage: {during}"
+    assert after and after[-1] is True, f"edge 2-3 not back at the end: {after[-5:]}"
+    # ... and the ideal targets met again within 10 s of rig time after the link is back.
+    moments, clock, last = _ideal_moments(record, ns, [1, 2, 3, 4])
+    back_t = next(t for rx, t in clock if rx >= up_at)
+    assert any(back_t <= t <= back_t + 10.0 for t in moments), \
+        f"not within the ideal targets in the 10 s after rig time {back_t:.2f}: {last}"
 
 
 if __name__ == "__main__":

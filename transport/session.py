@@ -164,6 +164,57 @@ def peer_config(
     return config
 
 
+# -- split runs: processes of several machines joined to one router -------------------------------
+#
+# What the namespace tests found (docs/multi-host.md, "Why clients, not peers"): a process that
+# joins from another machine must be a Zenoh *client* (peers open direct links whose full queues
+# block the publisher when a host goes away), and every process and the router must give up on a
+# full queue quickly: the project publishes with CongestionControl.BLOCK, and Zenoh's default
+# `wait_before_close` of 5 s stalls the whole team for 5 s when one host goes away.
+
+SPLIT_BLOCK_CLOSE_US = 500_000  # Zenoh's default: 5 000 000
+SPLIT_CONNECT_TIMEOUT_MS = 15_000
+_BLOCK_CLOSE_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+
+
+def split_run_defaults(config: zenoh.Config) -> zenoh.Config:
+    """The settings a multi-host run needs, where the config file does not set them: a short
+    ``wait_before_close`` and quick reconnection (every 0.25-1 s)."""
+    if not _is_set(config, _BLOCK_CLOSE_KEY):
+        _insert(config, _BLOCK_CLOSE_KEY, SPLIT_BLOCK_CLOSE_US)
+    if not _is_set(config, "connect/retry"):
+        _insert(config, "connect/retry", {"period_init_ms": 250, "period_max_ms": 1000,
+                                          "period_increase_factor": 1.5})
+    return config
+
+
+def client_config(connect: Sequence[str], config_file: str | Path | None = None,
+                  timeout_ms: int = SPLIT_CONNECT_TIMEOUT_MS) -> zenoh.Config:
+    """A client of the router at ``connect`` (a process of a split run, `agents watch`): the
+    file's other settings (lease...) kept, :func:`split_run_defaults` where it sets nothing,
+    listening on nothing. ``open()`` waits up to ``timeout_ms`` for the router (unless the file
+    says otherwise), then fails."""
+    config = _base_config(config_file)
+    _insert(config, "mode", "client")
+    _insert(config, "connect/endpoints", _endpoints("connect", connect))
+    _insert(config, "listen/endpoints", [])
+    if not _is_set(config, "connect/timeout_ms"):
+        _insert(config, "connect/timeout_ms", timeout_ms)
+    return split_run_defaults(config)
+
+
+def local_endpoint(listen: str) -> str:
+    """The endpoint a process on the router's own machine connects to for a router listening on
+    ``listen``: a wildcard address (``0.0.0.0``, ``[::]``) becomes the loopback address
+    (``localhost`` for ``tls/``, the name the router's certificate carries)."""
+    proto, _, address = listen.partition("/")
+    host, sep, port = address.rpartition(":")
+    if sep and host in ("0.0.0.0", "[::]", "::", ""):
+        host = "localhost" if proto == "tls" else "127.0.0.1"
+        return f"{proto}/{host}:{port}"
+    return listen
+
+
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """Open a Zenoh session; use the result as a context manager so that it gets closed.
 
@@ -265,7 +316,8 @@ def _only_tls(name: str, endpoints: Sequence[str]) -> list[str]:
 
 
 def secure_client_config(directory: str | Path, role: str, connect: Sequence[str] | None = None,
-                         config_file: str | Path | None = None) -> zenoh.Config:
+                         config_file: str | Path | None = None,
+                         timeout_ms: int = SECURE_CONNECT_TIMEOUT_MS) -> zenoh.Config:
     """A process's configuration in a secure run: a TLS client of the router as ``role``.
 
     ``connect`` defaults to the file's endpoints, else :data:`DEFAULT_SECURE_ENDPOINT`; every
@@ -287,7 +339,7 @@ def secure_client_config(directory: str | Path, role: str, connect: Sequence[str
     if not _is_set(config, "connect/timeout_ms"):
         # A client's open() fails at once when the router is not up yet; wait a while (a lab
         # machine started before the ODROID), not for ever (a one-shot command must end).
-        _insert(config, "connect/timeout_ms", SECURE_CONNECT_TIMEOUT_MS)
+        _insert(config, "connect/timeout_ms", timeout_ms)
     _insert(config, "listen/endpoints", [])
     _insert(config, "transport/link/tls", tls_settings(directory, role))
     return config
