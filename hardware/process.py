@@ -52,7 +52,7 @@ from typing import Any
 
 import zenoh
 
-from hardware.backend import RigBackend, RigTick
+from hardware.backend import Command, ForceCommand, RigBackend, RigTick
 from hardware.processes import PARENT_ENV, supervisor_gone
 from hardware.ticker import PeriodicThread
 from transport import codec, keys
@@ -73,6 +73,9 @@ FLUSH_S = 0.1
 """Pause between the last messages and closing the session: Zenoh sends in the background, and
 closing at once can lose what was just put."""
 MAX_RATE_HZ = 10_000.0
+COMMAND_TIMEOUT_S = 0.1
+"""A closed-loop command older than this (rig time) is replaced by 0 N."""
+_STOPPED = ForceCommand((0.0, 0.0), 1.0)
 
 
 class HardwareError(Exception):
@@ -157,6 +160,7 @@ class TickCounts:
     ticks: int = 0
     late: int = 0
     max_late_s: float = 0.0
+    stale_commands: int = 0
 
     def record(self, late_by_s: float, late_after_s: float) -> None:
         self.ticks += 1
@@ -212,7 +216,8 @@ class _Run:
                         if opts.duration_s is not None else None)
         self.rejects = codec.RejectCounter("hardware input")
         self.publish_errors = codec.RejectCounter("hardware output")
-        self.commands: dict[int, tuple[float, float]] = {}
+        self.commands: dict[int, ForceCommand] = {}
+        self.command_k: dict[int, int] = {}  # the tick each agent's command was computed for
         self.alive: set[int] = set()
         self.alive_changed = asyncio.Event()
         self.wake = asyncio.Event()
@@ -266,9 +271,17 @@ class _Run:
             self.rejects.add("command: unknown agent", item.key)
             return
         msg = codec.decode_or_count("command", item.payload, self.rejects, item.key)
-        if msg is not None:
-            f = msg["f"]
-            self.commands[agent] = (float(f[0]), float(f[1]))
+        if msg is None:
+            return
+        f, w = msg["f"], msg.get("w", 1.0)
+        if not 0.0 <= w <= 1.0:
+            self.rejects.add("command: weight outside [0, 1]", item.key)
+            return
+        if msg["k"] < self.command_k.get(agent, -1):
+            self.rejects.add("command: older than the one applied", item.key)
+            return
+        self.commands[agent] = ForceCommand((float(f[0]), float(f[1])), float(w))
+        self.command_k[agent] = msg["k"]
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -361,8 +374,22 @@ class _Run:
         finally:
             ticker.stop()
 
+    def _current_commands(self, k: int) -> dict[int, Command]:
+        """Each agent's newest command; one computed more than COMMAND_TIMEOUT_S of rig time ago
+        (an agent stopped, frozen or cut off) becomes 0 N: never its last value."""
+        limit = COMMAND_TIMEOUT_S * self.opts.rate_hz
+        out: dict[int, Command] = {}
+        for agent, command in self.commands.items():
+            if k - self.command_k[agent] > limit and command is not _STOPPED:
+                log.warning("agent %d's command is %.0f ms old: 0 N", agent,
+                            1e3 * (k - self.command_k[agent]) / self.opts.rate_hz)
+                self.commands[agent] = command = _STOPPED
+                self.counts.stale_commands += 1
+            out[agent] = command
+        return out
+
     async def _tick(self, k: int, t: float, deadline: float) -> None:
-        commands = dict(self.commands) if self.opts.control else None
+        commands = self._current_commands(k) if self.opts.control else None
         try:
             rig_tick: RigTick = await self.backend.tick(k, t, commands)
         except Exception as exc:
@@ -441,6 +468,8 @@ class _Run:
             msg["reason"] = reason
         if self.rejects.total:
             msg["rejected"] = self.rejects.as_dict()
+        if self.opts.control:
+            msg["stale_commands"] = self.counts.stale_commands
         self._put(self.status_pub, msg)
 
     async def finish(self) -> None:

@@ -201,14 +201,20 @@ async def test_closed_loop_commands_set_the_forces(router_endpoint, peer, ns, ch
     child = start(children, router_endpoint, ns, wait_for_agents=False, control=True)
     await wait_until(lambda: len(seen["meas", 1]) >= 10, "measurements")
     command = Publisher(peer, keys.command_key(ns, 1), "command")
+    learning = Publisher(peer, keys.command_key(ns, 3), "command")
     garbage = peer.declare_publisher(keys.command_key(ns, 2))
     garbage.put(b"\xc1 not msgpack")
 
     def commanded() -> bool:
-        command.put({"k": 0, "t": 0.0, "f": [1.5, -0.5]})
+        k = seen["meas", 1][-1]["k"]
+        command.put({"k": k, "t": 0.0, "f": [1.5, -0.5]})
+        learning.put({"k": k, "t": 0.0, "f": [9.0, 9.0], "w": 0.0})  # the rig's excitation
         return any(m["f"] == [1.5, -0.5] for m in seen["meas", 1])
 
     await wait_until(commanded, "the commanded force in agent 1's measurements")
+    last_k = seen["meas", 1][-1]["k"]
+    # No newer command: 0.1 s of rig time later the rig pushes 0 N, not the last command.
+    await wait_until(lambda: seen["meas", 1][-1]["k"] > last_k + 100, "ticks after the command")
     await wait_until(lambda: len(seen["status", None]) >= 2, "a status after the command")
     with Publisher(peer, keys.stop_key(ns), "stop") as stop:
         stop.put({"reason": "done"})
@@ -216,13 +222,23 @@ async def test_closed_loop_commands_set_the_forces(router_endpoint, peer, ns, ch
     assert code == 0, stderr
     ticks = assert_every_tick(seen, (1, 2, 3))
     final = assert_status_rate(seen, ticks)
-    first = next(i for i, m in enumerate(seen["meas", 1]) if m["f"] == [1.5, -0.5])
-    assert all(m["f"] == [0.0, 0.0] for m in seen["meas", 1][:first])
-    assert all(m["f"] == [1.5, -0.5] for m in seen["meas", 1][first:])
-    # Agents 2 and 3 sent nothing usable: no force. The garbage was counted, not fatal.
-    assert all(m["f"] == [0.0, 0.0] for m in seen["meas", 2] + seen["meas", 3])
+    ones = seen["meas", 1]
+    first = next(i for i, m in enumerate(ones) if m["f"] == [1.5, -0.5])
+    assert all(m["f"] == [0.0, 0.0] for m in ones[:first])
+    stale = next(i for i, m in enumerate(ones) if i > first and m["f"] == [0.0, 0.0])
+    assert all(m["f"] == [1.5, -0.5] for m in ones[first:stale])
+    assert all(m["f"] == [0.0, 0.0] for m in ones[stale:])
+    assert ones[stale]["k"] <= last_k + 0.1 * 500 + 60  # the timeout, and the last batch
+    # Agent 3 asked for its turret to be left to the excitation (weight 0): neither 0 N nor
+    # its (ignored) force while its command was fresh.
+    threes = [m["f"] for m in seen["meas", 3][first:stale]]
+    assert threes and all(f != [0.0, 0.0] and f != [9.0, 9.0] for f in threes)
+    # Agent 2 sent nothing usable: no force. The garbage was counted, not fatal.
+    assert all(m["f"] == [0.0, 0.0] for m in seen["meas", 2])
     assert final["rejected"] == {"command: bad msgpack": 1}
+    assert final["stale_commands"] == 2
     command.close()
+    learning.close()
     garbage.undeclare()
 
 

@@ -22,6 +22,7 @@ BUILDERS_WITH_ID = [
     (keys.estimate_key, "agent/{i}/estimate", "estimate"),
     (keys.command_key, "agent/{i}/command", "command"),
     (keys.faults_ack_key, "agent/{i}/faults_ack", "faults_ack"),
+    (keys.desired_key, "agent/{i}/desired", "desired"),
     (keys.alive_agent_key, "alive/agent/{i}", "alive_agent"),
 ]
 BUILDERS_NO_ID = [

@@ -16,6 +16,7 @@ FLOORS = (
     "transport",
     "hardware",
     "agents.estimator",
+    "agents.control",
     "agents.runtime",
     "agents.formats",
     "agents.apps",

@@ -16,7 +16,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from hardware.backend import RigTick
+from hardware.backend import ForceCommand, RigTick
 from hardware.forces import turret_force_world
 from hardware.rospo import esc_protocol as ep
 from hardware.rospo import tk3
@@ -359,6 +359,21 @@ async def test_open_loop_excitation_turns_the_platform(emulated: EmulatedRig,
     tick = await ticker.run(lambda: None, lambda tick: emulated.truth().omega > 0.5)
     assert tick.truth is not None and tick.truth["omega"] > 0.3  # the profile's positive ω
     assert rig.stop_reasons == [] and commands_received(emulated, "g") >= 4
+
+
+async def test_learning_agents_leave_their_turrets_to_the_excitation(emulated: EmulatedRig,
+                                                                    armed: RospoRig) -> None:
+    """Closed loop with every agent still learning (weight 0): the rig's excitation drives the
+    turrets as in open loop — the platform turns — and the agents' forces are ignored."""
+    rig = armed
+    ticker = Ticker(rig)
+    def learning() -> Commands:  # fresh objects every tick: new commands (as each message is)
+        return {a: ForceCommand((0.0, 0.0), 0.0) for a in AGENTS}
+
+    await ticker.run(learning, running(rig))
+    tick = await ticker.run(learning, lambda tick: emulated.truth().omega > 0.5)
+    assert tick.truth is not None and tick.truth["omega"] > 0.3
+    assert rig.stop_reasons == [] and rig.rejected_commands == {}
 
 
 # ------------------------------------------------------------------ building and opening

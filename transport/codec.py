@@ -171,10 +171,27 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "lat_ms": optional("float"),  # measurement -> estimate latency
         "stale": optional("tick"),
         "late": optional("bool"),
+        # Friction estimates (docs/friction.md), present once identifiable: viscous β N·s/m,
+        # Coulomb K_c N, rotational b N·m·s/rad and K_ω N·m.
+        "viscous": optional("float"),
+        "coulomb": optional("float"),
+        "rot_viscous": optional("float"),
+        "rot_coulomb": optional("float"),
     },
     "command": {
         **_HEADER,
         "f": required("vec2"),  # force command, world frame, N
+        "w": optional("float", default=1.0),  # its weight; the rest is the rig's excitation
+        "mode": optional("str"),  # "learning" | "blend" | "control" (docs/control.md)
+    },
+    "desired": {  # what an agent's controller tracks (docs/control.md)
+        **_HEADER,
+        "v_d": required("vec2"),  # desired CoM velocity, m/s
+        "omega_d": required("float"),  # desired rate, rad/s
+        "a_d": optional("vec2"),  # its derivative, m/s²
+        "omega_dot_d": optional("float"),  # rad/s²
+        "mode": required("str"),  # "learning" | "blend" | "control"
+        "w": required("float"),  # the command's weight in the applied force
     },
     "status": {
         **_HEADER,
@@ -691,14 +708,17 @@ _EXAMPLES: dict[str, dict[str, Any]] = {
     "estimate": {"v": 1, "k": 1200, "t": 2.4, "omega": 0.9, "z": [0.1, 0.2], "z_c": [0.0, 0.1],
                  "J": 0.61, "m": 5.3, "v_c": [0.0, 0.0], "f_mean": [0.1, 0.0], "eta": 0.02,
                  "d": {"1": 0.7, "3": None}, "phase": "mass", "lat_ms": 0.4, "stale": 0,
-                 "late": False},
-    "command": {"v": 1, "k": 1200, "t": 2.4, "f": [0.8, -0.2]},
+                 "late": False, "viscous": 1.0, "coulomb": 0.5, "rot_viscous": 0.22,
+                 "rot_coulomb": 0.1},
+    "command": {"v": 1, "k": 1200, "t": 2.4, "f": [0.8, -0.2], "w": 1.0, "mode": "control"},
     "status": {"v": 1, "k": 1200, "t": 2.4, "rotor_hz": [40.0, 41.5, 39.0, 40.2],
                "servo_rad": [0.1, -0.2, 0.0, 0.3], "battery_v": 15.8, "armed": False,
                "fault": None, "rig": "sim"},
     "faults": {"v": 1, "spec": {"default": {"delay": "5ms", "drop": 0.05},
                                 "link": [{"from": 1, "to": 2, "drop": 0.5, "reorder": True}]}},
     "stop": {"v": 1, "k": 15000, "t": 30.0, "reason": "duration reached"},
+    "desired": {"v": 1, "k": 1200, "t": 2.4, "v_d": [0.08, 0.0], "omega_d": 0.4,
+                "mode": "control", "w": 1.0},
     "faults_ack": {"v": 1, "k": 2500, "t": 5.0, "ok": True, "spec": {"between": [2, 3],
                                                                       "drop": 0.5}},
 }

@@ -12,6 +12,7 @@ Keys (builder -> ``parse_key`` kind)::
     NS/agent/<i>/estimate    estimate_key(ns, i)     "estimate"
     NS/agent/<i>/command     command_key(ns, i)      "command"
     NS/agent/<i>/faults_ack  faults_ack_key(ns, i)   "faults_ack"
+    NS/agent/<i>/desired     desired_key(ns, i)      "desired"
     NS/ctl/faults            faults_key(ns)          "faults"
     NS/ctl/stop              stop_key(ns)            "stop"
     NS/alive/agent/<i>       alive_agent_key(ns, i)  "alive_agent"
@@ -31,11 +32,12 @@ _FORBIDDEN_CHARS = frozenset("*$#?")
 
 #: Kinds of key that carry a codec payload (the rest are liveliness tokens).
 PAYLOAD_KINDS = frozenset(
-    {"meas", "truth", "status", "share", "estimate", "command", "faults", "stop", "faults_ack"}
+    {"meas", "truth", "status", "share", "estimate", "command", "faults", "stop", "faults_ack",
+     "desired"}
 )
 LIVELINESS_KINDS = frozenset({"alive_agent", "alive_rig"})
 
-_AGENT_LEAVES = frozenset({"share", "estimate", "command", "faults_ack"})
+_AGENT_LEAVES = frozenset({"share", "estimate", "command", "faults_ack", "desired"})
 _RIG_LEAVES = frozenset({"truth", "status"})
 _CTL_LEAVES = frozenset({"faults", "stop"})
 
@@ -97,6 +99,16 @@ def estimate_key(ns: str, agent_id: int) -> str:
 def command_key(ns: str, agent_id: int) -> str:
     """Force command of agent ``agent_id`` for its actuator (closed loop)."""
     return f"{validate_namespace(ns)}/agent/{_agent_chunk(agent_id)}/command"
+
+
+def desired_key(ns: str, agent_id: int) -> str:
+    """The motion agent ``agent_id``'s controller tracks, and its phase (closed loop)."""
+    return f"{validate_namespace(ns)}/agent/{_agent_chunk(agent_id)}/desired"
+
+
+def desired_wildcard(ns: str) -> str:
+    """Every agent's desired motion."""
+    return f"{validate_namespace(ns)}/agent/*/desired"
 
 
 def faults_key(ns: str) -> str:

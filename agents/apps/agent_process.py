@@ -30,10 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.control.trajectory import parse_trajectory
 from agents.estimator import EstimatorConfig, preset
 from agents.estimator.messages import Measurement
 from agents.formats.wire import estimate_to_wire, measurement_from_wire, share_from_wire, share_to_wire
 from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
+from agents.runtime.control_link import ControlLink, ControlOptions
 from hardware.processes import supervisor_gone
 from topologies import Topology
 from transport import keys
@@ -45,6 +47,10 @@ from transport.inbox import ThreadInbox
 from transport.session import open_session, peer_config
 
 log = logging.getLogger(__name__)
+
+
+DESIRED_EVERY = 10
+"""A closed-loop agent publishes what it tracks every this many ticks (50 Hz at 500 Hz)."""
 
 
 @dataclass
@@ -63,6 +69,7 @@ class AgentOptions:
     estimate_every: int = 5
     health_period_s: float = 0.2
     batch_ticks: int = 1
+    control: ControlOptions | None = None  # closed loop: run the controller, publish commands
 
 
 class AgentNode:
@@ -82,6 +89,15 @@ class AgentNode:
                                                    batch_ticks=opts.batch_ticks))
         self.estimator = self.runtime.estimator
         ns = opts.namespace
+        self.command_pub: Publisher | None = None
+        self.desired_pub: Publisher | None = None
+        if opts.control is not None:
+            c = opts.control
+            self.runtime.control = ControlLink(self.estimator, topo.agents,
+                                               parse_trajectory(c.trajectory), c.controller,
+                                               oracle=c.oracle)
+            self.command_pub = Publisher(session, keys.command_key(ns, self.i), "command")
+            self.desired_pub = Publisher(session, keys.desired_key(ns, self.i), "desired")
         # Our own messages, 1 000 a second: receivers validate them, the encoder need not.
         self.share_pub = Publisher(session, keys.share_key(ns, self.i), "share", validate=False)
         self.estimate_pub = Publisher(session, keys.estimate_key(ns, self.i), "estimate",
@@ -93,6 +109,7 @@ class AgentNode:
         self.neighbour_rejects = {j: RejectCounter(f"agent {self.i} from {j}")
                                   for j in self.neighbours}
         self.last_health = 0.0
+        self._desired_slot = -1
         self.stopped = False
         self.stop_reason = ""
 
@@ -105,6 +122,8 @@ class AgentNode:
             inbox.subscribe(s, keys.share_key(ns, j), f"share {j}", quiet=True)
         inbox.subscribe(s, keys.faults_key(ns), "faults")
         inbox.subscribe(s, keys.stop_key(ns), "stop")
+        if self.opts.control is not None and self.opts.control.oracle:
+            inbox.subscribe(s, keys.truth_key(ns), "truth")
         inbox.watch_alive(s, keys.alive_agents_wildcard(ns), "alive")
         self.token = declare_alive(s, keys.alive_agent_key(ns, self.i))
 
@@ -113,6 +132,9 @@ class AgentNode:
         self.share_pub.close()
         self.estimate_pub.close()
         self.ack_pub.close()
+        for pub in (self.command_pub, self.desired_pub):
+            if pub is not None:
+                pub.close()
         with contextlib.suppress(Exception):
             self.token.undeclare()
 
@@ -154,6 +176,8 @@ class AgentNode:
             self._on_faults(item)
         elif tag == "stop":
             self._on_stop(item)
+        elif tag == "truth":
+            self._on_truth(item)
 
     # -- inputs --------------------------------------------------------------------------------
     def _on_meas(self, r: Received) -> None:
@@ -174,6 +198,13 @@ class AgentNode:
             self.runtime.share(share, now)
         if self.runtime.held:
             self._step_ready(now)
+
+    def _on_truth(self, r: Received) -> None:
+        """The oracle's inputs: the newest truth of the batch."""
+        control = self.runtime.control
+        msgs = decode_batch_or_count("truth", r.payload, self.rejects, r.key)
+        if control is not None and msgs:
+            control.observe_truth(msgs[-1])
 
     def _on_faults(self, r: Received) -> None:
         msg = decode_or_count("faults", r.payload, self.rejects, r.key)
@@ -232,6 +263,24 @@ class AgentNode:
                 self.share_pub.put_batch(shares)
             except MessageError as exc:
                 self.rejects.add("unpublishable share", exc.reason)
+            self._publish_command()
+
+    def _publish_command(self) -> None:
+        """Closed loop: the command of the newest tick stepped (once per wake: the rig applies
+        the newest it has), and now and then what it tracks."""
+        command, pub = self.runtime.command, self.command_pub
+        if command is None or pub is None:
+            return
+        k = self.estimator.k or 0
+        self._publish(pub, {"v": 1, "k": k, "t": command.t, "f": [command.f[0], command.f[1]],
+                            "w": command.weight, "mode": command.mode})
+        if self.desired_pub is not None and k // DESIRED_EVERY != self._desired_slot:
+            self._desired_slot = k // DESIRED_EVERY
+            d = command.desired
+            self._publish(self.desired_pub, {"v": 1, "k": k, "t": command.t,
+                                             "v_d": [d.v[0], d.v[1]], "omega_d": d.omega,
+                                             "a_d": [d.a[0], d.a[1]], "omega_dot_d": d.omega_dot,
+                                             "mode": command.mode, "w": command.weight})
 
     def _step(self, meas: Measurement, wall: float | None) -> dict[str, Any]:
         """One tick: step, publish the estimate when due; returns the share to send."""

@@ -14,6 +14,8 @@ from rich.table import Table
 
 from agents.apps import cli_options as opt
 from agents.apps.console import err_console, estimates_table, progress_bar
+from agents.control.law import ControlGains
+from agents.runtime.control_link import ControlOptions
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +119,7 @@ def sim(
                                           "m/s (white).")] = 0.0,
     rate: opt.RateOpt = 500.0,
     seed: opt.SeedOpt = 1,
+    load_friction: opt.SimFrictionOpt = None,
 ) -> None:
     """Simulate the load model and write a measurement CSV (and its ground truth)."""
     from agents.formats.csvfiles import write_measurements, write_truth
@@ -125,7 +128,8 @@ def sim(
     topo = opt.topology(topology)
     params = opt.load_params(load, topo.n)
     seconds = opt.duration(duration)
-    run = _simulate(params, topo, seconds, rate, noise, seed, simulate_load)
+    friction = opt.load_friction(load_friction)
+    run = _simulate(params, topo, seconds, rate, noise, seed, simulate_load, friction)
     with out.open("w", encoding="utf-8") as fh:
         write_measurements(fh, run.ticks)
     if truth is not None:
@@ -135,11 +139,11 @@ def sim(
                       + (f", truth to {truth}" if truth else ""))
 
 
-def _simulate(params, topo, seconds, rate, noise, seed, simulate_load):
+def _simulate(params, topo, seconds, rate, noise, seed, simulate_load, friction=None):
     total = round(seconds * rate)
     with progress_bar("simulating", total) as bar:
         return simulate_load(params, topo.agents, duration_s=seconds, rate_hz=rate,
-                             vel_noise_std=noise, seed=seed,
+                             vel_noise_std=noise, seed=seed, friction=friction,
                              progress=lambda k, n: bar.update(0, completed=k))  # type: ignore
 
 
@@ -160,7 +164,9 @@ def replay(
                                           "time.")] = "60s",
     noise: Annotated[float, typer.Option("--noise", help="With --generate: velocity noise σ, "
                                          "m/s.")] = 0.0,
+    load_friction: opt.LoadFrictionOpt = None,
     estimator: opt.EstimatorOpt = "default",
+    friction: opt.FrictionModelOpt = None,
     consensus: opt.ConsensusOpt = None,
     rate: opt.RateOpt = 500.0,
     seed: opt.SeedOpt = 1,
@@ -191,19 +197,24 @@ def replay(
     from agents.runtime.simulate import simulate_load
 
     topo = opt.topology(topology)
-    cfg = opt.estimator_config(estimator, rate, consensus)
+    cfg = opt.estimator_config(estimator, rate, consensus, friction)
     plan = opt.fault_plan(topo, seed, faults, delay=delay, jitter=jitter,
                           distribution=distribution, drop=drop, burst=burst,
                           duplicate=duplicate, reorder=reorder)
     window_s = opt.duration(window, "--window")
+    load_fr = opt.load_friction(load_friction)
     truths = None
+    if load_friction is not None and not generate:
+        raise opt.UsageError("--load-friction needs --generate (it describes the simulated load)")
     if generate:
         if input is not None:
             raise ReplayError("give either an input file or --generate, not both")
         run = _simulate(opt.load_params(load, topo.n), topo, opt.duration(duration), rate, noise,
-                        seed, simulate_load)
+                        seed, simulate_load, load_fr)
         ticks, truths, total = iter(run.ticks), run.truths, len(run.ticks)
-        source = f"simulated load {load}, noise {noise} m/s"
+        source = f"simulated load {load}, noise {noise} m/s" + (
+            f", friction {load_fr.viscous:g},{load_fr.coulomb:g},{load_fr.rot_viscous:g},"
+            f"{load_fr.rot_coulomb:g}" if load_fr is not None else "")
     elif input is None:
         raise ReplayError("give a measurement CSV or MCAP file, or --generate")
     elif input.suffix == ".mcap":
@@ -245,7 +256,8 @@ def replay(
         write_summary(summary, offline_summary(result, {
             "topology": topo.name, "graph": topo.to_dict(), "rate_hz": rate, "seed": seed,
             "faults": plan.to_dict(), "rig": "replay", "estimator": estimator,
-            "consensus": cfg.consensus, "input": source, "batch_ticks": batch or 1}, "replay"))
+            "consensus": cfg.consensus, "friction": cfg.friction, "input": source,
+            "batch_ticks": batch or 1}, "replay"))
 
 
 def _recorded_batch(path: Path) -> int:
@@ -296,6 +308,26 @@ def _fault_args(faults: Path | None, **flags: object) -> list[str]:
     return out
 
 
+DEFAULT_GAINS = ControlGains()
+
+
+def _control_options(control: bool, trajectory: str, oracle: bool, k_v: float, k_omega: float,
+                     rig: str = "sim") -> ControlOptions | None:
+    """The agents' controller, None without --control; the control options refused without it."""
+    if not control:
+        changed = [name for name, given in (("--trajectory", trajectory != "hold"),
+                                            ("--control-oracle", oracle),
+                                            ("--k-v", k_v != DEFAULT_GAINS.k_v),
+                                            ("--k-omega", k_omega != DEFAULT_GAINS.k_omega))
+                   if given]
+        if changed:
+            raise opt.UsageError(f"{', '.join(changed)} only apply with --control")
+        return None
+    if oracle and rig != "sim":
+        raise opt.UsageError("--control-oracle needs the simulated rig's truth (--rig sim)")
+    return opt.control_options(trajectory, oracle, k_v, k_omega)
+
+
 @app.command()
 def up(
     topology: opt.TopologyOpt = "line4",
@@ -333,23 +365,38 @@ def up(
                                                 "MCAP file (Foxglove opens it).")] = None,
     summary: Annotated[Path | None, typer.Option("--summary", help="Run summary JSON to "
                                                  "write.")] = None,
-    control: Annotated[bool, typer.Option("--control", help="Closed loop: the rig applies the "
-                                          "agents' force commands.")] = False,
+    control: opt.ControlOpt = False,
+    trajectory: opt.TrajectoryOpt = "hold",
+    control_oracle: opt.ControlOracleOpt = False,
+    k_v: opt.GainVOpt = DEFAULT_GAINS.k_v,
+    k_omega: opt.GainOmegaOpt = DEFAULT_GAINS.k_omega,
+    friction: opt.FrictionModelOpt = None,
     namespace: NamespaceOpt = "rospo",
     zenoh_config: ZenohConfigOpt = None,
     connect: ConnectOpt = None,
-    listen: Annotated[str, typer.Option("--listen", help="The router's endpoint.")]
-    = "tcp/127.0.0.1:7447",
+    listen: Annotated[str | None, typer.Option(
+        "--listen", help="The router's endpoint (default tcp/127.0.0.1:7447, with --secure "
+        "tls/localhost:7447); tcp/0.0.0.0:7447 lets other machines join.")] = None,
     logs: Annotated[Path | None, typer.Option("--logs", help="Directory for each process's "
                                               "log.")] = None,
+    run: Annotated[str | None, typer.Option(
+        "--run", help="Split the run over machines: the processes this machine starts, "
+        "'hardware' and/or agent ids, e.g. --run hardware,1,2 --listen tcp/0.0.0.0:7447 on one "
+        "machine (it runs the router) and --run 3,4 --connect tcp/<that machine>:7447 on "
+        "another. Each waits for the whole team; the run ends with the rig. Default: all of "
+        "them, here.")] = None,
+    secure: Annotated[Path | None, typer.Option(
+        "--secure", help="Certificate directory of `agents certs make`: mutual TLS for every "
+        "process and the router (tls/ endpoints), access control by role.")] = None,
 ) -> None:
     """Run the live system: a Zenoh router, the hardware process (simulated rig by default) and
-    one process per agent, with a live table; stop cleanly at --duration or on Ctrl-C."""
+    one process per agent, with a live table; stop cleanly at --duration or on Ctrl-C. With
+    --run, only some of them, the rest on other machines (deploy/README.md, "Split runs")."""
     from agents.apps.supervisor import UpOptions, run_up
     from transport.keys import validate_namespace
 
     topo = opt.topology(topology)
-    opt.estimator_config(estimator, rate, consensus)
+    opt.estimator_config(estimator, rate, consensus, friction)
     if restart not in ("never", "on-failure"):
         raise opt.UsageError(f"--restart must be 'never' or 'on-failure', got {restart!r}")
     if rig not in ("sim", "rospo"):
@@ -363,14 +410,24 @@ def up(
              "burst": burst, "duplicate": duplicate}
     plan = opt.fault_plan(topo, seed, faults, reorder=reorder, **flags)  # type: ignore[arg-type]
     seconds = None if duration.strip() in ("0", "0s") else opt.duration(duration)
+    run_here = opt.run_set(run, topo) if run is not None else None
+    if run_here is not None and connect and listen is not None:
+        raise opt.UsageError("--run: give --listen (this machine runs the router) or --connect "
+                             "(join the router of another machine), not both")
+    if listen is None:
+        listen = "tls/localhost:7447" if secure is not None else "tcp/127.0.0.1:7447"
+    control_opts = _control_options(control, trajectory, control_oracle, k_v, k_omega, rig)
     code = run_up(UpOptions(
         topology_spec=topology, topology=topo, plan=plan,
         fault_args=_fault_args(faults, reorder=reorder, **flags)
-        + (["--consensus", consensus] if consensus else []), rig=rig, sim_profile=sim,
+        + (["--consensus", consensus] if consensus else [])
+        + (["--friction", friction] if friction else []), rig=rig, sim_profile=sim,
         rig_config=rig_config, arm=arm, duration_s=seconds, rate_hz=rate, seed=seed,
         restart=restart, estimator=estimator, record=record, summary=summary, control=control,
+        control_options=control_opts,
         namespace=namespace, zenoh_config=zenoh_config, connect=tuple(connect or ()),
-        listen=listen, logs=logs, batch_ticks=batch, require_on_time=require_on_time))
+        listen=listen, logs=logs, batch_ticks=batch, require_on_time=require_on_time,
+        run=run_here, secure=secure))
     raise typer.Exit(code)
 
 
@@ -399,6 +456,12 @@ def agent(
                                                 "every N ticks (shares go every tick).")] = 5,
     batch: BatchOpt = 1,
     secure: SecureOpt = None,
+    control: opt.ControlOpt = False,
+    trajectory: opt.TrajectoryOpt = "hold",
+    control_oracle: opt.ControlOracleOpt = False,
+    k_v: opt.GainVOpt = DEFAULT_GAINS.k_v,
+    k_omega: opt.GainOmegaOpt = DEFAULT_GAINS.k_omega,
+    friction: opt.FrictionModelOpt = None,
 ) -> None:
     """One agent process (what `agents up` starts; run it by hand for multi-host set-ups)."""
     from agents.apps.agent_process import AgentOptions
@@ -407,7 +470,7 @@ def agent(
     topo = opt.topology(topology)
     if i not in topo.agents:
         raise opt.UsageError(f"agent {i} is not in topology {topo.name} (agents {list(topo.agents)})")
-    cfg = opt.estimator_config(estimator, rate, consensus)
+    cfg = opt.estimator_config(estimator, rate, consensus, friction)
     plan = opt.fault_plan(topo, seed, faults, delay=delay, jitter=jitter,
                           distribution=distribution, drop=drop, burst=burst,
                           duplicate=duplicate, reorder=reorder)
@@ -418,7 +481,8 @@ def agent(
             agent=i, topology=topo, estimator=estimator, config=cfg, rate_hz=rate,
             namespace=namespace, connect=eps, zenoh_config=zcfg, plan=plan,
             silence_s=opt.duration(silence, "--silence"), estimate_every=max(1, estimate_every),
-            batch_ticks=batch))
+            batch_ticks=batch,
+            control=_control_options(control, trajectory, control_oracle, k_v, k_omega)))
     raise typer.Exit(code)
 
 
@@ -484,6 +548,37 @@ def router(
     code = run_router(RouterOptions(listen=tuple(listen or ()), zenoh_config=zenoh_config,
                                     connect=tuple(connect or ()), namespace=namespace,
                                     secure=secure))
+    raise typer.Exit(code)
+
+
+@app.command()
+def watch(
+    connect: Annotated[list[str], typer.Option(
+        "--connect", help="The run's router, e.g. tcp/192.168.1.20:7447 (tls/... with "
+        "--secure; repeatable).")],
+    topology: opt.TopologyOpt = "line4",
+    record: Annotated[Path | None, typer.Option("--record", help="Record every key of the "
+                                                "run to this MCAP file.")] = None,
+    summary: Annotated[Path | None, typer.Option("--summary", help="Summary JSON of the whole "
+                                                 "team to write at the end.")] = None,
+    idle: Annotated[str, typer.Option("--idle", help="Stop when the rig has sent no truth "
+                                      "this long (once it started).")] = "10s",
+    namespace: NamespaceOpt = "rospo",
+    zenoh_config: ZenohConfigOpt = None,
+    secure: Annotated[Path | None, typer.Option(
+        "--secure", help="Certificate directory of `agents certs make`: join over mutual TLS "
+        "as the 'observer' role (it may subscribe, never publish).")] = None,
+) -> None:
+    """Watch a running experiment from any machine: the live table of the whole team (every
+    agent, wherever it runs), optionally recorded and summed up; ends when the run does (or on
+    Ctrl-C, which leaves the run going and still writes the recording and summary)."""
+    from agents.apps.watch import WatchOptions, run_watch
+
+    topo = opt.topology(topology)
+    code = run_watch(WatchOptions(
+        topology_spec=topology, topology=topo, connect=tuple(connect), namespace=namespace,
+        zenoh_config=zenoh_config, secure=secure, record=record, summary=summary,
+        idle_s=opt.duration(idle, "--idle")))
     raise typer.Exit(code)
 
 

@@ -45,6 +45,7 @@ from agents.apps.report_plots import (
     _plot_network,
     _plot_phases,
     _plot_status,
+    _plot_tracking,
 )
 from agents.apps.sweep_page import render_sweep
 from agents.formats.summary import estimate_dict
@@ -234,6 +235,8 @@ def _recording_report(source: Path, out_dir: Path) -> Path:
             plots.append(_plot_errors(run, agents, out_dir))
         plots.append(_plot_consensus(run, agents, out_dir))
         plots.append(_plot_phases(run, agents, out_dir))
+        if run.desired:
+            plots.append(_plot_tracking(run, agents, truths, out_dir))
         if any(("lat_ms" in m or "stale" in m) for msgs in run.estimates.values()
                for m in msgs[-1:]):
             plots.append(_plot_network(run, agents, out_dir))

@@ -28,7 +28,7 @@ PHASES = ("kinematic", "centroid", "dynamic", "complete")
 VECTORS = frozenset({"z", "z_c", "v_c"})
 
 _TOPIC = re.compile(r"^(?P<ns>.+)/(?:(?P<rig>rig/(?:truth|status))|rig/meas/(?P<meas>\d+)|"
-                    r"agent/(?P<est>\d+)/estimate)$")
+                    r"agent/(?P<est>\d+)/estimate|agent/(?P<desired>\d+)/desired)$")
 
 
 class ReportError(ValueError):
@@ -49,6 +49,7 @@ class RecordedRun:
     estimates: dict[int, list[dict[str, Any]]] = field(default_factory=dict)  # by agent
     meas: dict[int, list[dict[str, Any]]] = field(default_factory=dict)
     status: list[dict[str, Any]] = field(default_factory=list)
+    desired: dict[int, list[dict[str, Any]]] = field(default_factory=dict)  # closed loop, by agent
     rejects: codec.RejectCounter = field(
         default_factory=lambda: codec.RejectCounter("recorded message"))
 
@@ -81,7 +82,8 @@ def read_run(path: Path) -> RecordedRun:
         m = _TOPIC.match(topic)
         if m is None:
             continue
-        kind = "estimate" if m["est"] else "meas" if m["meas"] else m["rig"].removeprefix("rig/")
+        kind = "estimate" if m["est"] else "meas" if m["meas"] else "desired" if m["desired"] \
+            else m["rig"].removeprefix("rig/")
         try:
             codec.validate(kind, msg)
         except codec.MessageError as exc:
@@ -91,6 +93,8 @@ def read_run(path: Path) -> RecordedRun:
             run.estimates.setdefault(int(m["est"]), []).append(msg)
         elif kind == "meas":
             run.meas.setdefault(int(m["meas"]), []).append(msg)
+        elif kind == "desired":
+            run.desired.setdefault(int(m["desired"]), []).append(msg)
         elif kind == "truth":
             if msg["k"] not in run.truth:
                 run.truth[msg["k"]] = truth_from_wire(msg)

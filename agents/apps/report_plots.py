@@ -99,6 +99,39 @@ def _plot_estimates(run: RecordedRun, agents: list[int], truths: list[Truth],
     return out
 
 
+def _plot_tracking(run: RecordedRun, agents: list[int], truths: list[Truth],
+                   out_dir: Path) -> tuple[str, Path]:
+    """Closed loop: v_C (x, y) and ω desired (the first agent's `desired` messages), true and
+    estimated (every agent), with the stretch every agent controlled shaded."""
+    fig = _figure(10, 8)
+    axes = fig.subplots(3, 1, sharex=True)
+    first = min(run.desired)
+    desired = thin(run.desired[first])
+    tt = [tr.t for tr in truths]
+    for ax, (label, unit, c) in zip(axes, (("v_C x", "m/s", 0), ("v_C y", "m/s", 1),
+                                           ("ω", "rad/s", None))):
+        for pos, a in enumerate(agents):
+            msgs = thin(run.estimates.get(a, []))
+            key = "omega" if c is None else "v_c"
+            ax.plot([m["t"] for m in msgs],
+                    [_nan(m[key]) if c is None else _component(m[key], c) for m in msgs],
+                    color=_colour(pos), linewidth=0.8, label=f"agent {a} estimate")
+        if truths:
+            ax.plot(tt, [tr.omega if c is None else tr.v_c[c] for tr in truths], color="black",
+                    linewidth=1, label="truth")
+        ax.plot([m["t"] for m in desired],
+                [m["omega_d"] if c is None else m["v_d"][c] for m in desired], color="grey",
+                linestyle="--", linewidth=1.5, label="desired")
+        controlled = [m["t"] for m in desired if m["mode"] == "control"]
+        if controlled:
+            ax.axvspan(controlled[0], controlled[-1], color="green", alpha=0.06)
+        _finish(ax, f"{label} ({unit})")
+    axes[-1].set_xlabel("t (s)")
+    title = "closed loop: desired (dashed), true (black) and estimated motion; shaded: under control"
+    fig.suptitle(title)
+    return title, _save(fig, out_dir / "tracking.png")
+
+
 def _plot_errors(run: RecordedRun, agents: list[int], out_dir: Path) -> tuple[str, Path]:
     fig = _figure(11, 9)
     axes = fig.subplots(3, 2, sharex=True).ravel()

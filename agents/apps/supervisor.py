@@ -6,6 +6,15 @@ the Zenoh router; start the recorder; start the children; wait until every proce
 token is up (the hardware process starts ticking only then); run until the rig reports its duration
 reached, a process fails for good, or Ctrl-C; then stop: `NS/ctl/stop` → SIGTERM → SIGKILL, each
 with a timeout, and write the summary and close the recording.
+
+Split runs (`--run hardware,1,2` here, `--run 3,4` on another machine): each supervisor starts
+and supervises only the processes named, and waits for the whole team's liveliness tokens. The
+one without `--connect` runs the router; one with `--connect` joins it as a Zenoh client, and its
+children are clients too (docs/multi-host.md: peers' direct links and Zenoh's 5 s
+`wait_before_close` stalled the team when a host went away). The run is the rig's: the
+supervisor that runs `hardware` ends it for everyone (`NS/ctl/stop`); the others stop when it
+ends (the stop message, the rig's status "stopped", or the rig's token gone for
+`RIG_GONE_S`), and a Ctrl-C there stops only that machine's processes.
 """
 
 from __future__ import annotations
@@ -16,27 +25,45 @@ import logging
 import platform
 import signal
 import sys
+import tempfile
 import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
 from agents.apps.console import err_console
-from agents.apps.live_table import live_table
+from agents.apps.live_table import live_table, tracking_line
 from agents.formats.run_state import RunState
 from agents.formats.summary import overload, write_summary
+from agents.runtime.control_link import ControlOptions
 from hardware.processes import ManagedProcess, cli_argv, describe_exit, stop_all
 from topologies import Topology
 from transport import codec, keys
-from transport.bridge import Publisher, Received, subscribe_to_queue, watch_alive
+from transport.bridge import Publisher, Received, Subscription, subscribe_to_queue, watch_alive
 from transport.faults import FaultPlan
-from transport.session import open_session, router_config
+from transport.session import (
+    client_config,
+    local_endpoint,
+    open_session,
+    router_config,
+    secure_client_config,
+    secure_router,
+    split_run_defaults,
+    tls_settings,
+    write_config,
+)
 
 log = logging.getLogger(__name__)
 
 # A stop must be quick on a loaded machine (Ctrl-C: everything gone within 2 s): the recording
 # writes what arrived before the stop for at most this long, and counts the rest as dropped.
 RECORD_STOP_BUDGET_S = 0.5
+# A split run's supervisor without the hardware process stops when the rig's liveliness token has
+# been gone this long (its machine is down or cut off; a short outage is survived).
+RIG_GONE_S = 15.0
 
 
 @dataclass
@@ -57,6 +84,7 @@ class UpOptions:
     record: Path | None = None
     summary: Path | None = None
     control: bool = False
+    control_options: ControlOptions | None = None  # with control: the agents' controller
     namespace: str = "rospo"
     zenoh_config: Path | None = None
     connect: tuple[str, ...] = ()
@@ -65,6 +93,27 @@ class UpOptions:
     startup_timeout_s: float = 60.0
     batch_ticks: int = 4
     require_on_time: bool = False
+    # Split runs: the processes this machine starts, "hardware" and agent ids as text (None:
+    # all of them, the whole run on one machine). See the module docstring.
+    run: tuple[str, ...] | None = None
+    secure: Path | None = None  # certificate directory: mutual TLS, access control by role
+
+    @property
+    def split(self) -> bool:
+        return self.run is not None
+
+    @property
+    def joins(self) -> bool:
+        """Whether this supervisor joins another machine's router instead of running one."""
+        return self.run is not None and bool(self.connect)
+
+    @property
+    def runs_hardware(self) -> bool:
+        return self.run is None or "hardware" in self.run
+
+    @property
+    def local_agents(self) -> tuple[int, ...]:
+        return tuple(a for a in self.topology.agents if self.run is None or str(a) in self.run)
 
 
 class Supervisor:
@@ -78,20 +127,65 @@ class Supervisor:
         self._subs: list[Any] = []
         self._interrupts = 0
         self.overloaded: list[str] = []
+        self._child_config: Path | None = None  # split runs: the children's Zenoh file
+        self._rig_gone_since: float | None = None
+        self._own_stop = False  # stopped for a reason of this machine (Ctrl-C, SIGTERM)
+        self._ready_at: float | None = None  # every process of the team alive
 
     # -- children --------------------------------------------------------------------------------
     def _common(self) -> list[str]:
         o = self.opts
         args = ["--topology", o.topology_spec, "--rate", repr(o.rate_hz), "--seed", str(o.seed),
                 "--namespace", o.namespace, "--batch", str(o.batch_ticks)]
-        for ep in self._child_connect():
-            args += ["--connect", ep]
-        if o.zenoh_config is not None and not o.connect:
-            args += ["--zenoh-config", str(o.zenoh_config)]
+        if self._child_config is not None:
+            # split run: a client of the router; endpoints and settings in the file
+            args += ["--zenoh-config", str(self._child_config)]
+        else:
+            for ep in self._child_connect():
+                args += ["--connect", ep]
+            if o.zenoh_config is not None and not o.connect:
+                args += ["--zenoh-config", str(o.zenoh_config)]
+        if o.secure is not None:
+            args += ["--secure", str(o.secure)]
         return args
 
     def _child_connect(self) -> list[str]:
+        if self.opts.split or self.opts.secure is not None:
+            return list(self.opts.connect) if self.opts.joins else \
+                [local_endpoint(self.opts.listen)]
         return list(self.opts.connect) or [self.opts.listen]
+
+    def _session_config(self) -> zenoh.Config:
+        """This supervisor's own session: the router, or (joining) a client of another's."""
+        o = self.opts
+        if o.joins:
+            wait_ms = int(o.startup_timeout_s * 1000)
+            if o.secure is not None:
+                config = secure_client_config(o.secure, "supervisor", o.connect, o.zenoh_config,
+                                              timeout_ms=wait_ms)
+                return split_run_defaults(config)
+            return client_config(o.connect, o.zenoh_config, timeout_ms=wait_ms)
+        if o.split or o.secure is not None:
+            config = router_config(listen=[o.listen], connect=() if o.split else o.connect,
+                                   config_file=o.zenoh_config)
+        else:
+            config = router_config(listen=None if o.zenoh_config else [o.listen],
+                                   connect=o.connect, config_file=o.zenoh_config)
+        if o.secure is not None:
+            secure_router(config, o.secure, o.namespace)
+        return split_run_defaults(config) if o.split else config
+
+    def _check_roles(self) -> None:
+        """With --secure: every certificate this machine's processes need, before any starts."""
+        o = self.opts
+        if o.secure is None:
+            return
+        roles = [f"agent-{a}" for a in o.local_agents]
+        if o.runs_hardware:
+            roles.insert(0, "hardware")
+        roles.append("supervisor" if o.joins else "router")
+        for role in roles:
+            tls_settings(o.secure, role)
 
     def _make_children(self) -> None:
         o = self.opts
@@ -104,11 +198,21 @@ class Supervisor:
             hw.append("--arm")
         if o.control:
             hw.append("--control")
-        self._add("hardware", cli_argv(*hw), max_restarts=0)
-        for a in o.topology.agents:
+        if o.runs_hardware:
+            self._add("hardware", cli_argv(*hw), max_restarts=0)
+        for a in o.local_agents:
             argv = cli_argv("agent", str(a), *self._common(), "--estimator", o.estimator,
-                            *o.fault_args)
+                            *o.fault_args, *self._control_args())
             self._add(f"agent {a}", argv, max_restarts=3 if o.restart == "on-failure" else 0)
+
+    def _control_args(self) -> list[str]:
+        c = self.opts.control_options
+        if not self.opts.control or c is None:
+            return []
+        gains = c.controller.gains
+        args = ["--control", "--trajectory", c.trajectory, "--k-v", repr(gains.k_v),
+                "--k-omega", repr(gains.k_omega)]
+        return [*args, "--control-oracle"] if c.oracle else args
 
     def _add(self, name: str, argv: list[str], max_restarts: int) -> None:
         log_path = None
@@ -159,41 +263,25 @@ class Supervisor:
 
     def _on_sigint(self) -> None:
         self._interrupts += 1
+        self._own_stop = self._own_stop or self.stop_reason is None
         self.request_stop("interrupted (Ctrl-C)")
         if self._interrupts > 1:
             for c in self.children.values():
                 c.signal(signal.SIGKILL)
 
+    def _on_sigterm(self) -> None:
+        self._own_stop = self._own_stop or self.stop_reason is None
+        self.request_stop("SIGTERM")
+
     # -- Zenoh inputs ------------------------------------------------------------------------------
     def _subscribe(self, session: Any, loop: asyncio.AbstractEventLoop) -> None:
-        ns = self.opts.namespace
-        st = self.state
-
-        def decoded(kind: str, handler: Any) -> Any:
-            def on(r: Received) -> None:
-                for msg in codec.decode_batch_or_count(kind, r.payload, self.rejects, r.key):
-                    handler(r, msg)
-            return on
-
-        def on_estimate(r: Received, msg: dict) -> None:
-            _, agent = keys.parse_key(ns, r.key)
-            if agent is not None:
-                st.on_estimate(agent, msg)
-
-        self._subs += [
-            subscribe_to_queue(session, keys.estimate_wildcard(ns), loop,
-                               decoded("estimate", on_estimate)),
-            subscribe_to_queue(session, keys.truth_key(ns), loop,
-                               decoded("truth", lambda r, m: st.on_truth(m))),
-            subscribe_to_queue(session, keys.status_key(ns), loop,
-                               decoded("status", lambda r, m: st.on_status(m))),
-            subscribe_to_queue(session, keys.stop_key(ns), loop,
-                               decoded("stop", lambda r, m: st.on_stop(m))),
-            watch_alive(session, keys.alive_wildcard(ns), loop, self._on_alive),
-        ]
+        self._subs += subscribe_run(session, self.opts.namespace, self.state, self.rejects, loop,
+                                    self._on_alive)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         (self.state.alive.add if alive else self.state.alive.discard)(key)
+        if key == keys.alive_rig_key(self.opts.namespace):
+            self._rig_gone_since = None if alive else time.monotonic()
 
     def _all_alive(self) -> bool:
         ns = self.opts.namespace
@@ -215,15 +303,20 @@ class Supervisor:
                 "seed": o.seed, "faults": o.plan.to_dict(), "rig": o.rig,
                 "sim": o.sim_profile, "estimator": o.estimator, "duration_s": o.duration_s,
                 "control": o.control, "namespace": o.namespace, "versions": versions,
-                "batch_ticks": o.batch_ticks,
+                "batch_ticks": o.batch_ticks, "secure": o.secure is not None,
+                **({"run": list(o.run)} if o.run is not None else {}),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv[1:]}
 
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
         o = self.opts
-        config = router_config(listen=None if o.zenoh_config else [o.listen],
-                               connect=o.connect, config_file=o.zenoh_config)
-        with open_session(config) as session:
+        self._check_roles()
+        config = self._session_config()
+        with tempfile.TemporaryDirectory(prefix="rospo-up-") as tmp, \
+                open_session(config) as session:
+            if o.split:
+                self._child_config = write_config(
+                    client_config(self._child_connect(), o.zenoh_config), Path(tmp) / "child.json5")
             self._subscribe(session, loop)
             stop_pub = Publisher(session, keys.stop_key(o.namespace), "stop")
             recording = None
@@ -233,7 +326,7 @@ class Supervisor:
                                               {k: json.dumps(v) if not isinstance(v, str) else v
                                                for k, v in self.config_record().items()})
             loop.add_signal_handler(signal.SIGINT, self._on_sigint)
-            loop.add_signal_handler(signal.SIGTERM, lambda: self.request_stop("SIGTERM"))
+            loop.add_signal_handler(signal.SIGTERM, self._on_sigterm)
             self._make_children()
             for child in self.children.values():
                 child.start()
@@ -244,10 +337,16 @@ class Supervisor:
             finally:
                 reason = self.stop_reason or "stopped"
                 self.state.add_stop("supervisor", reason)
-                try:
-                    stop_pub.put({"v": 1, "reason": reason, "t": self.state.rig_t})
-                except Exception:
-                    log.exception("could not publish the stop message")
+                if o.runs_hardware:  # the run is the rig's: its supervisor ends it for everyone
+                    try:
+                        stop_pub.put({"v": 1, "reason": reason, "t": self.state.rig_t})
+                    except Exception:
+                        log.exception("could not publish the stop message")
+                elif self._own_stop:
+                    # Without the stop message (this machine's own stop): SIGTERM at once.
+                    err_console.print("stopping this machine's processes only; the run goes on")
+                    for child in self.children.values():
+                        child.signal(signal.SIGTERM)
                 await stop_all(list(self.children.values()))
                 await asyncio.sleep(0.05)  # last health reports still in flight
                 summary = self.summary()
@@ -265,6 +364,14 @@ class Supervisor:
         return 1 if self.failed else 0
 
     async def _wait_for_start(self, started: float) -> None:
+        if self.opts.split:
+            o = self.opts
+            here = ", ".join(o.run or ())
+            err_console.print(f"this machine runs: {here}; "
+                              + (f"joined the router at {', '.join(o.connect)}" if o.joins
+                                 else f"router listening on {o.listen}")
+                              + f"; waiting up to {o.startup_timeout_s:.0f} s for the rest of "
+                              "the team")
         while not self._all_alive():
             self._check_children()
             if self.stop_reason is not None:
@@ -280,20 +387,23 @@ class Supervisor:
                 return
             await asyncio.sleep(0.05)
         log.info("all processes alive after %.2f s", time.monotonic() - started)
+        self._ready_at = time.monotonic()
 
     async def _supervise(self, started: float) -> None:
         o = self.opts
         title = (f"agents up: {o.topology.name}, rig {o.rig}"
                  + (f"/{o.sim_profile}" if o.rig == "sim" else "")
-                 + (f", {o.duration_s:g} s" if o.duration_s else ""))
+                 + (f", {o.duration_s:g} s" if o.duration_s else "")
+                 + (f"; here: {', '.join(o.run)}" if o.run is not None else ""))
+        ns = o.namespace if o.split else None
         if err_console.is_terminal:
             from rich.live import Live
 
-            with Live(live_table(self.state, self.children, title), console=err_console,
+            with Live(live_table(self.state, self.children, title, ns), console=err_console,
                       auto_refresh=False) as live:
                 while await self._watch_once(started):
-                    live.update(live_table(self.state, self.children, title), refresh=True)
-                live.update(live_table(self.state, self.children, title), refresh=True)
+                    live.update(live_table(self.state, self.children, title, ns), refresh=True)
+                live.update(live_table(self.state, self.children, title, ns), refresh=True)
             return
         last_print = time.monotonic()
         while await self._watch_once(started):  # no terminal (CI, a service): a line every 5 s
@@ -302,6 +412,8 @@ class Supervisor:
                 err_console.print(f"t={self.state.rig_t:.1f}s  " + "  ".join(
                     f"{a}:{v.estimate.phase if v.estimate else '-'}"
                     for a, v in self.state.views.items()))
+                if self.state.desired:
+                    err_console.print("  " + tracking_line(self.state))
 
     async def _watch_once(self, started: float) -> bool:
         """One supervision round (4 per second); False once the run must stop."""
@@ -309,6 +421,13 @@ class Supervisor:
         self._check_children()
         if self.state.stop_requested is not None:
             self.request_stop(self.state.stop_requested)
+        if not self.opts.runs_hardware:
+            # The rig is another machine's: stop with it; its duration is not ours to judge.
+            self._follow_the_rig()
+            self.state.update_rates()
+            return self.stop_reason is None
+        if self.opts.split:
+            started = self._ready_at or started
         limit = None if self.opts.duration_s is None else self.opts.duration_s + 60.0
         if limit is not None and time.monotonic() - started > limit:
             self.request_stop("wall-clock limit (the rig did not reach its duration)")
@@ -316,37 +435,26 @@ class Supervisor:
         self.state.update_rates()
         return self.stop_reason is None
 
+    def _follow_the_rig(self) -> None:
+        st = self.state.status
+        if st.get("state") == "stopped":
+            self.request_stop(f"rig stopped ({st.get('reason') or 'no reason given'})")
+        elif (self._rig_gone_since is not None
+              and time.monotonic() - self._rig_gone_since > RIG_GONE_S):
+            self.failed.append("rig gone")
+            self.request_stop(f"the rig's liveliness token has been gone for {RIG_GONE_S:.0f} s "
+                              "(its machine is down or cut off)")
+
     # -- the end -----------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
-        from agents.formats.summary import agent_entry
-
-        st = self.state
-        agents: dict[str, Any] = {}
-        links: dict[str, Any] = {}
-        ticks = 0
-        for a, view in st.views.items():
-            h = view.health
-            child = self.children.get(f"agent {a}")
-            if view.estimate is None:
-                agents[str(a)] = {"estimate": None, "error": None, "late_ticks": h.get(
-                    "late_ticks"), "latency_ms": h.get("latency_ms"), "cpu_s": h.get("cpu_s"),
-                    "restarts": child.restarts if child else 0, "rejected": h.get("rejected")}
-                continue
-            agents[str(a)] = agent_entry(
-                view.estimate, st.errors_finite(a), late_ticks=h.get("late_ticks", 0),
-                latency_ms=h.get("latency_ms"), cpu_s=h.get("cpu_s"),
-                restarts=child.restarts if child else 0, rejected=h.get("rejected", 0),
-                ticks=h.get("ticks"), missed_ticks=h.get("missed_ticks"),
-                neighbours=h.get("neighbours"), error_max_last_5s=view.peak_errors())
-            links.update(h.get("links", {}))
-            ticks = max(ticks, view.estimate.k + 1)
-        status = dict(st.status)
-        return {"config": self.config_record(), "ticks": ticks, "agents": agents,
-                "links": dict(sorted(links.items())), "stops": st.stops,
-                "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
-                                                    "fault", "cpu_s", "esc_commands", "realtime")},
-                "failed": self.failed, "supervisor_rejected": self.rejects.total,
-                "supervisor_cpu_s": time.process_time()}
+        o = self.opts
+        restarts = {a: child.restarts for a in o.topology.agents
+                    if (child := self.children.get(f"agent {a}")) is not None}
+        # A split run's supervisor summarizes its own agents (`agents watch` the whole team).
+        out = team_summary(self.state, self.config_record(), o.local_agents, restarts)
+        out.update({"failed": self.failed, "supervisor_rejected": self.rejects.total,
+                    "supervisor_cpu_s": time.process_time()})
+        return out
 
     def _print_end(self) -> None:
         from agents.apps.console import estimates_table
@@ -356,6 +464,8 @@ class Supervisor:
             errors = {a: self.state.errors_finite(a) for a in final}
             err_console.print(estimates_table(final, None, 0, "final estimates", errors))
         lines = [f"stopped: {self.stop_reason}"]
+        if self.state.desired:
+            lines.append(tracking_line(self.state))
         if self.failed:
             lines.append("failed: " + "; ".join(self.failed))
         if self.overloaded:
@@ -367,6 +477,92 @@ class Supervisor:
         if self.opts.summary:
             lines.append(f"summary: {self.opts.summary}")
         err_console.print("\n".join(lines))
+
+
+def subscribe_run(session: Any, ns: str, state: RunState, rejects: codec.RejectCounter,
+                  loop: asyncio.AbstractEventLoop, on_alive: Callable[[str, bool], Any],
+                  on_truth: Callable[[list[dict[str, Any]]], Any] | None = None
+                  ) -> list[Subscription]:
+    """Feed ``state`` from a run's estimates, truth, status and stop messages, and report its
+    liveliness tokens to ``on_alive`` (what `agents up` and `agents watch` show and sum up).
+    ``on_truth`` gets each truth sample's ticks (default: into ``state``)."""
+
+    def decoded(kind: str, handler: Callable[[Received, dict[str, Any]], Any]
+                ) -> Callable[[Received], None]:
+        def on(r: Received) -> None:
+            for msg in codec.decode_batch_or_count(kind, r.payload, rejects, r.key):
+                handler(r, msg)
+        return on
+
+    def on_estimate(r: Received, msg: dict[str, Any]) -> None:
+        _, agent = keys.parse_key(ns, r.key)
+        if agent is not None:
+            state.on_estimate(agent, msg)
+
+    def on_desired(r: Received, msg: dict[str, Any]) -> None:
+        _, agent = keys.parse_key(ns, r.key)
+        if agent is not None:
+            state.on_desired(agent, msg)
+
+    def truth_batch(r: Received) -> None:
+        msgs = codec.decode_batch_or_count("truth", r.payload, rejects, r.key)
+        if on_truth is not None:
+            on_truth(msgs)
+        else:
+            for msg in msgs:
+                state.on_truth(msg)
+
+    return [
+        subscribe_to_queue(session, keys.estimate_wildcard(ns), loop,
+                           decoded("estimate", on_estimate)),
+        subscribe_to_queue(session, keys.truth_key(ns), loop, truth_batch),
+        subscribe_to_queue(session, keys.status_key(ns), loop,
+                           decoded("status", lambda r, m: state.on_status(m))),
+        subscribe_to_queue(session, keys.stop_key(ns), loop,
+                           decoded("stop", lambda r, m: state.on_stop(m))),
+        subscribe_to_queue(session, keys.desired_wildcard(ns), loop,
+                           decoded("desired", on_desired)),
+        watch_alive(session, keys.alive_wildcard(ns), loop, on_alive),
+    ]
+
+
+def team_summary(state: RunState, config: Mapping[str, Any], agents: Iterable[int],
+                 restarts: Mapping[int, int]) -> dict[str, Any]:
+    """The run summary's configuration, per-agent (``agents``) estimates, errors and health,
+    their links, the stops seen and the rig's status (restarts: of the agents supervised here;
+    absent ones are reported as 0)."""
+    from agents.formats.summary import agent_entry
+
+    st = state
+    entries: dict[str, Any] = {}
+    links: dict[str, Any] = {}
+    ticks = 0
+    for a in agents:
+        view = st.views[a]
+        h = view.health
+        if view.estimate is None:
+            entries[str(a)] = {"estimate": None, "error": None, "late_ticks": h.get(
+                "late_ticks"), "latency_ms": h.get("latency_ms"), "cpu_s": h.get("cpu_s"),
+                "restarts": restarts.get(a, 0), "rejected": h.get("rejected")}
+            continue
+        entries[str(a)] = agent_entry(
+            view.estimate, st.errors_finite(a), late_ticks=h.get("late_ticks", 0),
+            latency_ms=h.get("latency_ms"), cpu_s=h.get("cpu_s"),
+            restarts=restarts.get(a, 0), rejected=h.get("rejected", 0),
+            ticks=h.get("ticks"), missed_ticks=h.get("missed_ticks"),
+            neighbours=h.get("neighbours"), error_max_last_5s=view.peak_errors())
+        links.update(h.get("links", {}))
+        ticks = max(ticks, view.estimate.k + 1)
+    status = dict(st.status)
+    out = {"config": dict(config), "ticks": ticks, "agents": entries,
+           "links": dict(sorted(links.items())), "stops": st.stops,
+           "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
+                                               "fault", "cpu_s", "esc_commands", "realtime")}}
+    if st.desired:  # closed loop
+        st.tracking.saturated = dict(status.get("limit_counts") or {})
+        out["tracking"] = {**st.tracking.to_dict(),
+                           "stale_commands": status.get("stale_commands", 0)}
+    return out
 
 
 def run_up(opts: UpOptions) -> int:

@@ -34,7 +34,8 @@ class LaggedStages:
     mean:      the team's mean inputs (f̃x N, f̃y N, η̃ N·m) of the newest fed interval
     """
 
-    __slots__ = ("_fed_k", "_fed_theta", "_lag", "_obs_cache", "_omega_at", "_start_t", "cfg",
+    __slots__ = ("_fed_k", "_fed_theta", "_fric_cache", "_lag", "_obs_cache", "_omega_at",
+                 "_start_t", "cfg",
                  "ledger", "mass", "mean", "n", "observer", "reported", "theta")
 
     def __init__(self, cfg: EstimatorConfig, n_agents: int, ledger: Ledger) -> None:
@@ -53,6 +54,7 @@ class LaggedStages:
         self.mass: MassRegression | None = None
         self.reported = False  # the observer's ẑ_C and Ĵ are good enough to report
         self._obs_cache: tuple[float, Vec2 | None, float | None] = (-1.0, None, None)
+        self._fric_cache: tuple[float, tuple[float | None, float | None]] = (-1.0, (None, None))
 
     # -- the agent's own history ------------------------------------------------------------------
     def turn(self, rate: float, dt: float) -> None:
@@ -95,6 +97,30 @@ class LaggedStages:
             x += c * (ca * e[0] - sa * e[1])
             y += c * (sa * e[0] + ca * e[1])
         return (x, y)
+
+    def contact_spread(self) -> float | None:
+        """S = Σ_a ‖ẑ_a‖² (m²) over the team, every agent's centroid offset from the team's edge
+        graph as in `centroid` (the controller's denominator, docs/control.md); None until the
+        whole graph is known. Edge vectors of different blocks are turned to the present first,
+        as `centroid` does: the offsets must be those of one instant."""
+        values, coeffs = self.ledger.team_edge_estimates()
+        if not values:
+            return None
+        B = self.ledger.block_ticks
+        turned: list[Vec2] = []
+        for block, e in values:
+            then = self._theta_at((block + 1) * B - 1)
+            if then is None:
+                return None
+            turned.append(rotate(e, self.theta - then))
+        total = 0.0
+        for c in coeffs:
+            x = y = 0.0
+            for w, e in zip(c.values(), turned):
+                x += w * e[0]
+                y += w * e[1]
+            total += x * x + y * y
+        return total
 
     # -- stages 9 and 11 behind the tick -----------------------------------------------------------
     def feed(self, intervals: Iterable[Interval]) -> None:
@@ -187,3 +213,18 @@ class LaggedStages:
         """Stage 11's m̂ (kg) once the regression has run mass_min_s."""
         mass = self.mass
         return mass.mass if mass is not None and mass.elapsed >= self.cfg.mass_min_s else None
+
+    def friction_estimate(self) -> tuple[float | None, float | None, float | None, float | None]:
+        """(β̂ N·s/m, K̂_c N, b̂ N·m·s/rad, K̂_ω N·m) of the friction model (docs/friction.md):
+        the rotational pair once Ĵ is reported, the linear pair once m̂ is, each None while the
+        motion has not made it identifiable."""
+        obs = self.observer
+        b = k_w = beta = k_c = None
+        frac = self.cfg.friction_report_frac
+        if obs is not None and self.reported:
+            if self._fric_cache[0] != obs.elapsed:
+                self._fric_cache = (obs.elapsed, obs.rot_friction(frac))
+            b, k_w = self._fric_cache[1]
+        if self.mass_estimate() is not None and self.mass is not None:
+            beta, k_c = self.mass.lin_friction(frac)
+        return beta, k_c, b, k_w

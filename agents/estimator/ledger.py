@@ -96,8 +96,8 @@ class Ledger:
     """Agent `me`'s view of the team's records (n agents, blocks of `block_ticks` ticks)."""
 
     __slots__ = ("_boundary", "_coeffs", "_edge_values", "_graph", "_own_epoch", "_own_hist",
-                 "_paired", "_run", "_sums", "block_ticks", "latest", "me", "n", "rejected",
-                 "window")
+                 "_paired", "_run", "_sums", "_team_coeffs", "block_ticks", "latest", "me", "n",
+                 "rejected", "window")
 
     def __init__(self, me: int, n_agents: int, *, block_ticks: int = 10, window: int = 4) -> None:
         self.me = me
@@ -116,6 +116,7 @@ class Ledger:
         self._paired: dict[tuple[int, int], tuple[int, Vec2]] = {}
         self._graph: set[tuple[int, int]] = set()
         self._coeffs: dict[tuple[int, int], float] | None = None  # None: graph changed
+        self._team_coeffs: list[dict[tuple[int, int], float]] | None = None  # every agent's
 
     # -- own contributions -------------------------------------------------------------------------
     def add_own(self, k: int, f: Vec2, eta: float, ready: bool,
@@ -234,6 +235,7 @@ class Ledger:
         if key not in self._graph:
             self._graph.add(key)
             self._coeffs = None
+            self._team_coeffs = None
         values = self._edge_values.setdefault((a, j), {})
         values[block] = e
         if len(values) > _EDGE_BLOCKS:
@@ -262,6 +264,27 @@ class Ledger:
                 return []
             out.append((c, both[0], both[1]))
         return out
+
+
+    def team_edge_estimates(self) -> tuple[list[tuple[int, Vec2]],
+                                           list[dict[tuple[int, int], float]]]:
+        """Every agent's centroid offset in the same terms as `edge_estimates`: the edges'
+        (block, ē_e) and, per agent a of the team, its coefficients c^a_e (ẑ_a = Σ_e c^a_e ē_e).
+        For the controller's Σ_a ‖ẑ_a‖² (docs/control.md). Empty until the graph is known."""
+        if len(self.latest) < self.n:
+            return [], []
+        if self._team_coeffs is None:
+            team = sorted(self.latest)
+            self._team_coeffs = [centroid_coefficients(a, team, self._graph) for a in team]
+        paired = self._paired
+        values: list[tuple[int, Vec2]] = []
+        edges = list(self._team_coeffs[0]) if self._team_coeffs else []
+        for edge in edges:
+            both = paired.get(edge)
+            if both is None:
+                return [], []
+            values.append(both)
+        return values, [{e: c.get(e, 0.0) for e in edges} for c in self._team_coeffs]
 
 
 def centroid_coefficients(me: int, agents: Sequence[int],

@@ -15,9 +15,11 @@ from typing import Any
 from agents.estimator.messages import Estimate
 from agents.formats.wire import estimate_from_wire
 from agents.runtime.scoring import estimate_errors
+from agents.runtime.tracking import TrackingScore
 from hardware.sim.load import Truth
 
 TRUTH_HISTORY = 2000  # ticks of truth kept for pairing (4 s at 500 Hz)
+DESIRED_FRESH_S = 0.2  # a desired message older than this: that agent is not controlling
 FINAL_WINDOW_S = 5.0  # the summary's `error_max_last_5s`: the issues' "over its last 5 s"
 
 
@@ -80,6 +82,9 @@ class RunState:
         self.stop_requested: str | None = None
         self.rig_t = 0.0
         self.rig_k: int | None = None
+        # Closed loop: each agent's newest `desired` message, and how the load tracked it.
+        self.desired: dict[int, dict[str, Any]] = {}
+        self.tracking = TrackingScore()
 
     def on_truth(self, msg: dict[str, Any]) -> None:
         tr = truth_from_wire(msg)
@@ -87,6 +92,26 @@ class RunState:
         self.rig_k, self.rig_t = msg["k"], msg["t"]
         while len(self.truths) > TRUTH_HISTORY:
             self.truths.popitem(last=False)
+        if self.desired:
+            self._track(tr)
+
+    def on_desired(self, agent: int, msg: dict[str, Any]) -> None:
+        """An agent's `desired` message (closed loop): what it tracks and its phase."""
+        if agent in self.views:
+            self.desired[agent] = msg
+
+    def _track(self, tr: Truth) -> None:
+        """Score the true v_C and ω against the desired motion, carried from the newest desired
+        message to the truth's instant along its own derivatives, while every agent controls."""
+        newest = max(self.desired.values(), key=lambda m: m["t"])
+        controlled = len(self.desired) == len(self.agents) and all(
+            m["mode"] == "control" and tr.t - m["t"] <= DESIRED_FRESH_S
+            for m in self.desired.values())
+        dt = tr.t - newest["t"]
+        a = newest.get("a_d") or (0.0, 0.0)
+        v_d = (newest["v_d"][0] + a[0] * dt, newest["v_d"][1] + a[1] * dt)
+        omega_d = newest["omega_d"] + (newest.get("omega_dot_d") or 0.0) * dt
+        self.tracking.add(tr.t, tr.v_c, tr.omega, v_d, omega_d, controlled)
 
     def on_estimate(self, agent: int, msg: dict[str, Any]) -> None:
         view = self.views.get(agent)

@@ -30,8 +30,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from agents.control.controller import Command
 from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Measurement, Share
+from agents.runtime.control_link import ControlLink
 from agents.runtime.latency import LatencyHistogram
 from transport.codec import RejectCounter
 from transport.delivery import DeliveryQueue
@@ -86,6 +88,8 @@ class AgentRuntime:
         self.late_ticks = 0
         self.missed_ticks = 0
         self.waits_expired = 0
+        self.control: ControlLink | None = None  # closed loop: set by the driver
+        self.command: Command | None = None  # the controller's, for the tick just stepped
 
     # -- events ---------------------------------------------------------------------------------
     def measurement(self, meas: Measurement, now: float, extra: Any = None) -> None:
@@ -192,7 +196,10 @@ class AgentRuntime:
         """Step the estimator with ``meas`` and what the links have delivered by its time."""
         inbox = [msg for _, msg in self.deliveries.due(meas.t, self.batch_first(meas.k))]
         self.ticks += 1
-        return self.estimator.step(meas, inbox)  # type: ignore[arg-type]
+        share, est = self.estimator.step(meas, inbox)  # type: ignore[arg-type]
+        if self.control is not None:
+            self.command = self.control.after_step(share, est)
+        return share, est
 
     def latency_observed(self, seconds: float) -> bool:
         """The driver measured rig publication → our step for the last tick; whether it was

@@ -69,7 +69,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 from hardware import forces
-from hardware.backend import AgentMeasurement, RigTick, Vec2
+from hardware.allocation import allocate
+from hardware.backend import AgentMeasurement, CommandError, RigTick, Vec2, blended, command_parts
 from hardware.pose_velocity import (
     PlanarPose,
     PlanarVelocityTracker,
@@ -168,6 +169,8 @@ class RospoRig:
         self._predictions: dict[int | None, tuple[Vec2, Vec2, float] | None] = {}
         self._predictions_at: float | None = None
         self._command_f: dict[int, Vec2] = {}
+        self._command_w: dict[int, float] = {}  # each command's weight against the excitation
+        self._blend_f: dict[int, Vec2] | None = None  # this tick's excitation, while blending
         self._command_t: dict[int, float] = {}
         self._command_obj: dict[int, object] = {}
         self._last_meas: dict[int, AgentMeasurement] = {
@@ -200,7 +203,7 @@ class RospoRig:
 
     @property
     def rejected_commands(self) -> Counter[str]:
-        """Commands refused, by reason (unknown_agent, not_a_vector, not_finite)."""
+        """Commands refused, by reason (unknown_agent, not_a_vector, not_finite, bad_weight)."""
         return self._rejections.counts
 
     @property
@@ -385,9 +388,13 @@ class RospoRig:
         emulated = self._emulated
         exact = emulated.truth_at(loop_now) if emulated is not None and not emulated.closed \
             else None
-        mocap = self._mocap_state(loop_now) if exciting or exact is None else None
+        blending = self._opened and commands is not None and self.arm_requested and \
+            not self._halted and any(w < 1.0 for w in self._command_w.values())
+        mocap = self._mocap_state(loop_now) if exciting or blending or exact is None else None
         if exciting:
             commands = self._excitation(t, mocap)
+        # Agents still learning (weight < 1) leave their turret (partly) to the excitation.
+        self._blend_f = self._excitation(t, mocap) if blending else None
         if self._opened and commands is not None:
             self._take_commands(commands, loop_now)
             self._drive(loop_now)
@@ -460,14 +467,12 @@ class RospoRig:
                 self._rejections.add("unknown_agent", repr(agent))
                 continue
             try:
-                fx, fy = float(value[0]), float(value[1])
-            except (TypeError, ValueError, IndexError, KeyError):
-                self._rejections.add("not_a_vector", f"agent {agent}: {value!r}")
+                f, weight = command_parts(value)
+            except CommandError as exc:
+                self._rejections.add(exc.reason, f"agent {agent}: {exc}")
                 continue
-            if not (math.isfinite(fx) and math.isfinite(fy)):
-                self._rejections.add("not_finite", f"agent {agent}: {value!r}")
-                continue
-            self._command_f[agent] = (fx, fy)
+            self._command_f[agent] = f
+            self._command_w[agent] = weight
             self._command_t[agent] = loop_now
 
     def _drive(self, loop_now: float) -> None:
@@ -493,16 +498,27 @@ class RospoRig:
             esc.session.set_speeds(speeds, oldest)
 
     def _inverse(self, yaw: float) -> tuple[list[float], list[float]]:
+        """Rotor speeds and servo angles for the agents' forces (blended with the excitation by
+        their weights), spread within the turrets' reach by internal forces first
+        (hardware.allocation)."""
         servo = self.servo
         feedback = servo.feedback if servo is not None else None
+        blend = self._blend_f
+        wanted = [blended(self._command_f[a], self._command_w.get(a, 1.0),
+                          blend.get(a) if blend else None) for a in self.agents]
+        c, s = math.cos(yaw), math.sin(yaw)
+        positions = [(c * x - s * y, s * x + c * y)
+                     for x, y in self.config.platform.turret_offsets_m]
+        zeros = self.config.servo.zero_offsets_rad
+        allocation = allocate(wanted, positions, yaw, self.models, offsets=zeros)
+        if allocation.saturated:
+            self.limited_commands["allocation"] += 1
         speeds: list[float] = []
         angles: list[float] = []
-        for i, agent in enumerate(self.agents):
+        for i, f in enumerate(allocation.forces):
             channel = self.config.servo.channels[i]
             now = feedback.position_rad[channel - 1] if feedback is not None else 0.0
-            command = forces.turret_command(self._command_f[agent],
-                                            yaw + self.config.servo.zero_offsets_rad[i],
-                                            self.models[i], now)
+            command = forces.turret_command(f, yaw + zeros[i], self.models[i], now)
             if command.limited is not None:
                 self.limited_commands[command.limited] += 1
             speeds.append(command.rotor_hz)

@@ -38,7 +38,8 @@ import math
 from collections import Counter, deque
 from collections.abc import Mapping, Sequence
 
-from hardware.backend import AgentMeasurement, RigTick
+from hardware.allocation import allocate
+from hardware.backend import AgentMeasurement, Command, RigTick, blended, command_parts
 from hardware.forces import turret_commands, turret_force_world
 from hardware.pose_velocity import PlanarVelocityTracker
 from hardware.sim.excitation import Excitation, ExcitationProfile
@@ -144,7 +145,7 @@ class SimRig:
         if not self._stopped:
             await self.stop("closed")
 
-    async def tick(self, k: int, t: float, commands: dict[int, Vec2] | None) -> RigTick:
+    async def tick(self, k: int, t: float, commands: dict[int, Command] | None) -> RigTick:
         return self.advance(k, t, commands)
 
     async def stop(self, reason: str) -> None:
@@ -166,7 +167,7 @@ class SimRig:
 
     # --- the tick ------------------------------------------------------------------------------
 
-    def advance(self, k: int, t: float, commands: Mapping[int, Vec2] | None = None) -> RigTick:
+    def advance(self, k: int, t: float, commands: Mapping[int, Command] | None = None) -> RigTick:
         """Move the rig to tick k at time t (s) and return its measurements, truth and status
         (the sans-I/O core of :meth:`tick`). Ticks must increase; the first one starts the clock."""
         if self._k is not None and k <= self._k:
@@ -184,6 +185,8 @@ class SimRig:
         self._k, self._t = k, t
 
         desired = self._desired(t, commands)
+        if commands is not None and not self._ideal:
+            desired = self._allocated(desired)
         if self._ideal:
             self._forces = desired
             forces = desired
@@ -201,29 +204,47 @@ class SimRig:
         meas = {a: AgentMeasurement(f=f, vel=v) for a, f, v in zip(self.agents, forces, velocities)}
         return RigTick(k=k, t=t, meas=meas, truth=self._truth(), status=self._status(rotor, servo))
 
-    def _desired(self, t: float, commands: Mapping[int, Vec2] | None) -> list[Vec2]:
+    def _desired(self, t: float, commands: Mapping[int, Command] | None) -> list[Vec2]:
+        """The world force (N) each turret is asked for: the excitation in open loop; in closed
+        loop each agent's command, blended with the excitation by its weight (an agent still
+        learning sends weight 0), 0 N for an agent without a valid command."""
         n = len(self.agents)
         if self._stopped:
             return [(0.0, 0.0)] * n
         if commands is None:
             return self.excitation.forces(self.physics.load, t)
-        out: list[Vec2] = []
+        parts: list[tuple[Vec2, float] | None] = []
         for a in self.agents:
-            f = commands.get(a)
-            if f is None:
-                out.append((0.0, 0.0))
+            c = commands.get(a)
+            if c is None:
+                parts.append(None)
                 continue
             try:
-                fx, fy = float(f[0]), float(f[1])
-            except (TypeError, ValueError, IndexError):
-                fx = fy = math.nan
-            if not (math.isfinite(fx) and math.isfinite(fy)):
-                self.rejected["non-finite command"] += 1
-                if self.rejected["non-finite command"] == 1:
-                    log.warning("ignored a non-finite force command for agent %s", a)
-                fx = fy = 0.0
-            out.append((fx, fy))
+                parts.append(command_parts(c))
+            except ValueError as exc:
+                self.rejected["bad command"] += 1
+                if self.rejected["bad command"] == 1:
+                    log.warning("ignored a force command for agent %s: %s", a, exc)
+                parts.append(None)
+        excitation = self.excitation.forces(self.physics.load, t) \
+            if any(p is not None and p[1] < 1.0 for p in parts) else None
+        out: list[Vec2] = []
+        for i, p in enumerate(parts):
+            if p is None:
+                out.append((0.0, 0.0))
+            else:
+                out.append(blended(p[0], p[1], excitation[i] if excitation is not None else None))
         return out
+
+    def _allocated(self, desired: list[Vec2]) -> list[Vec2]:
+        """Closed loop: forces within the turrets' reach with the same net force and moment
+        (hardware.allocation: internal forces added); what cannot be delivered is counted."""
+        physics = self.physics
+        result = allocate(desired, physics.load.contact_positions(), self._yaw_meas,
+                          self.profile.thrust)
+        if result.saturated:
+            self.limit_counts["allocation"] += 1
+        return list(result.forces)
 
     def _command(self, desired: list[Vec2]) -> None:
         physics = self.physics
@@ -305,9 +326,13 @@ class SimRig:
         self.battery_v = max(BATTERY_EMPTY_V, v)
 
     def _truth(self) -> dict[str, object]:
-        return self.physics.truth().as_message()
+        truth = self.physics.truth().as_message()
+        fr = self.profile.friction
+        if fr is not None:  # an extension of the truth message: what the oracle feeds forward
+            truth["friction"] = [fr.viscous, fr.coulomb, fr.rot_viscous, fr.rot_coulomb]
+        return truth
 
     def _status(self, rotor: Sequence[float], servo: Sequence[float]) -> dict[str, object]:
         return {"rotor_hz": list(rotor), "servo_rad": list(servo), "battery_v": self.battery_v,
                 "armed": True, "fault": None, "rig": "sim", "profile": self.profile.name,
-                "limited": list(self.limited)}
+                "limited": list(self.limited), "limit_counts": dict(self.limit_counts)}
