@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from agents.formats.recording import read_recording
-from tests.test_live_system import start_up
+from test_live_system import start_up
 
 pytestmark = pytest.mark.slow
 
