@@ -11,9 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_live_system import start_up
 
 from agents.formats.recording import read_recording
-from test_live_system import start_up
 
 pytestmark = pytest.mark.slow
 
