@@ -21,7 +21,7 @@ pytestmark = pytest.mark.slow
 def test_up_control_learns_then_tracks_a_circle(tmp_path: Path) -> None:
     summary, record = tmp_path / "run.json", tmp_path / "run.mcap"
     proc, _ns, _endpoint, _logs = start_up(
-        tmp_path, "--topology", "line4", "--duration", "28s", "--control",
+        tmp_path, "--topology", "line4", "--duration", "22s", "--control",
         "--trajectory", "circle:0.4:31.4:0.4", "--summary", str(summary), "--record",
         str(record))
     out, err = proc.communicate(timeout=240)

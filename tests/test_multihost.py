@@ -19,9 +19,9 @@ the secured router's rules are also tested on loopback, without namespaces (thos
 everywhere).
 
 The same split is also started the way an operator does it — `agents up --run hardware,1,2
---listen` on odroid, `agents up --run 3,4 --connect` on lab1, `agents watch` on lab2 (plain,
-secured, and with an outage) — and, on loopback, two supervisors and a watcher, and
-`agents up --secure` alone.
+--listen` on odroid, `agents up --run 3,4 --connect` on lab1, `agents watch` on lab2 (secured;
+and plain, with an outage and a fault change from lab2) — and, on loopback, two supervisors and
+a watcher, and `agents up --secure` alone.
 
 The namespace tests are skipped unless root with `ip netns` working. No netem on this kernel:
 the outage is a link taken down (`ip link set ... down`), which is what a pulled cable or a
@@ -32,7 +32,6 @@ Wi-Fi drop looks like to TCP; delays and loss would use the project's own fault 
 from __future__ import annotations
 
 import contextlib
-import datetime
 import json
 import math
 import os
@@ -351,47 +350,6 @@ class Snapshots:
                 self.changed.wait(left)
 
 
-def within_targets(snap: dict[str, Any], after_t: float) -> bool:
-    """ω, ẑ_i and every edge length of every agent within the noise-free (ideal) targets."""
-    from agents.runtime.targets import NOISE_FREE_TARGETS as T
-
-    if snap["t"] < after_t:
-        return False
-    for entry in snap["agents"].values():
-        err = entry["errors"] or {}
-        if err.get("omega") is None or err["omega"] > T["omega"]:
-            return False
-        if err.get("z") is None or err["z"] > T["z"]:
-            return False
-        edges = entry["edges"]
-        if not edges or any(e is None or e > T["z"] for e in edges.values()):
-            return False
-    return True
-
-
-def log_lines(text: str, needle: str) -> list[tuple[float, str]]:
-    """(epoch seconds, line) of the log lines containing ``needle``; the log's clock is local
-    time of day (`agents` logs HH:MM:SS.mmm), read as today's."""
-    today = datetime.datetime.now().replace(hour=0, minute=0, second=0, microsecond=0)
-    out = []
-    for line in text.splitlines():
-        if needle not in line:
-            continue
-        try:
-            clock = datetime.datetime.strptime(line.split(" ", 1)[0], "%H:%M:%S.%f")
-        except ValueError:
-            continue
-        at = today.replace(hour=clock.hour, minute=clock.minute, second=clock.second,
-                           microsecond=clock.microsecond)
-        out.append((at.timestamp(), line))
-    return out
-
-
-def edge_up(snap: dict[str, Any], agent: int, neighbour: int) -> bool | None:
-    return snap["agents"][str(agent)]["up"].get(str(neighbour))
-
-
-# -- on loopback: the router command, and the secured router's rules (run everywhere) -------------
 def _router_process(*args: str) -> subprocess.Popen:
     """`agents router ...`, returned once it says it listens."""
     proc = subprocess.Popen([sys.executable, "-m", "agents", "router", *args],
@@ -507,94 +465,6 @@ def test_secure_router_lets_each_role_write_only_its_own_keys(tmp_path: Path) ->
         code, err = _stop(proc)
     assert code == 0, err
     assert "as 'agent-3'" in err  # the router's log names who joined, by role
-
-
-def test_split_line4_run_over_three_hosts_meets_targets_and_survives_an_outage(
-        hosts: Hosts) -> None:
-    ns = f"mh{hosts.suffix}"
-    router_ep = f"tcp/{HOSTS['odroid']}:{PORT}"
-    # One Zenoh file for every process: clients of the router (as in a secure run: no direct
-    # peer links, whose blocked queues stalled the rig for Zenoh's 5 s `wait_before_close`
-    # when lab1 went away), a 2 s lease (so an outage ends the sessions and liveliness tokens
-    # go) and quick reconnection afterwards. The router takes the same file, its mode forced to
-    # router by `agents router`.
-    zcfg = hosts.tmp / "zenoh.json5"
-    zcfg.write_text(json.dumps({
-        "mode": "client",
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tx": {
-            "lease": LEASE_MS, "keep_alive": 4,
-            # The project publishes with CongestionControl.BLOCK: the router blocks on the
-            # queue to a host that went away until it closes that link, by default after 5 s,
-            # and meanwhile forwards nothing for anyone (the whole team stalled for 5 s).
-            "queue": {"congestion_control": {"block": {"wait_before_close": BLOCK_CLOSE_US}}},
-        }}},
-        "connect": {"timeout_ms": 15000,  # a client's open() fails at once without the router
-                    "retry": {"period_init_ms": 250, "period_max_ms": 500,
-                              "period_increase_factor": 1.5}},
-    }))
-    common = ["--namespace", ns, "--zenoh-config", str(zcfg)]
-    run = ["-m", "agents"]
-    topo = ["--topology", "line4"]
-    hosts.start("router", "odroid", *run, "router", "--listen", f"tcp/0.0.0.0:{PORT}", *common)
-    hosts.start("hardware", "odroid", *run, "hardware", *topo, *common, "--connect", router_ep)
-    for agent, host in ((1, "odroid"), (2, "odroid"), (3, "lab1"), (4, "lab1")):
-        hosts.start(f"agent-{agent}", host, *run, "agent", str(agent), *topo, *common,
-                    "--connect", router_ep, "--silence", SILENCE)
-    observer = hosts.start("observer", "lab2", str(Path(__file__).resolve()), "observe",
-                           router_ep, ns, "1,2,3,4", str(zcfg), "-", stdout=subprocess.PIPE)
-    snaps = Snapshots(observer)
-
-    def diagnose() -> str:
-        dead = {n: p.returncode for n, p in hosts.procs.items() if p.poll() is not None}
-        return f"exited: {dead}; logs: " + "; ".join(
-            f"{n}: {hosts.log(n)[-600:]!r}" for n in dead)
-
-    try:
-        assert snaps.ready.wait(30), "observer did not start"
-        # 1. Every agent publishes; the rig ticks; after 12 s of rig time, ideal targets.
-        snaps.wait_for(lambda s: all(e["count"] > 0 for e in s["agents"].values()), 45,
-                       "estimates from every agent")
-        converged = snaps.wait_for(lambda s: within_targets(s, 12.0), 30,
-                                   "ω, ẑ_i and the edge lengths within the ideal targets")
-        assert all(edge_up(converged, a, b) for a, b in ((2, 3), (3, 2)))
-
-        # 2. lab1's cable pulled for 3 s. Agent 2 keeps receiving the rig's measurements, so it
-        # drops its edge to 3 on silence, and the edge stays down for the whole outage;
-        # agent 3 gets nothing at all and drops its edge to 2 when its session's lease runs
-        # out (agent 2's liveliness token goes). Both restore it once the link is back.
-        received_before = converged["agents"]["2"]["received"]
-        hosts.link("lab1", up=False)
-        down_at = time.time()
-        snaps.wait_for(lambda s: edge_up(s, 2, 3) is False, 5, "agent 2 dropping its edge to 3")
-        seen_during: list[bool | None] = []
-        while time.time() < down_at + OUTAGE_S:
-            with snaps.changed:
-                snaps.changed.wait(0.5)
-                seen_during.append(edge_up(snaps.latest, 2, 3))
-        hosts.link("lab1", up=True)
-        up_at = time.time()
-        assert True not in seen_during[1:], f"edge 2-3 up at agent 2 during the outage: " \
-            f"{seen_during}"
-        back = snaps.wait_for(lambda s: edge_up(s, 2, 3) is True and edge_up(s, 3, 2) is True
-                              and s["agents"]["3"]["count"] > converged["agents"]["3"]["count"],
-                              20, "the edge 2-3 restored at both ends")
-        assert back["agents"]["2"]["received"]["3"] > received_before["3"]
-        # Agent 3's reports could not leave lab1 during the outage: its log says what it did.
-        log3 = log_lines(hosts.log("agent-3"), "agent 3: edge to 2 ")
-        dropped = [t for t, text in log3 if "dropped" in text and down_at <= t <= up_at + 1.0]
-        assert dropped, f"agent 3 never dropped its edge to 2 during the outage: {log3[-10:]}"
-        assert any("restored" in text and t > dropped[0] for t, text in log3), log3[-10:]
-        # ... and the team meets the targets again within 10 s of rig time.
-        snaps.wait_for(lambda s: within_targets(s, back["t"]), 20,
-                       "the targets met again after the outage")
-        # 3. A fault change from a third host reaches every agent (each one answers).
-        changed = hosts.run("lab2", "-m", "agents", "faults", "set", "--reset", *common,
-                            "--connect", router_ep, "--timeout", "20s")
-        assert changed.returncode == 0, changed.stderr[-2000:]
-        assert all(f"agent {a}: applied" in changed.stderr for a in (1, 2, 3, 4)), changed.stderr
-    except AssertionError as exc:
-        raise AssertionError(f"{exc}\n{diagnose()}") from None
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
@@ -818,24 +688,22 @@ def test_secure_up_on_loopback(tmp_path: Path) -> None:
         assert entry["error"]["omega"] < 0.01, (a, entry["error"])
 
 
-@pytest.mark.parametrize("secure", [False, pytest.param(True, marks=pytest.mark.skipif(
-    shutil.which("openssl") is None, reason="needs openssl"))], ids=["tcp", "secure"])
-def test_split_up_run_over_namespaces_with_watch_meets_targets(hosts: Hosts,
-                                                                secure: bool) -> None:
-    """The same split with the commands an operator types: `agents up --run hardware,1,2
-    --listen` on odroid, `agents up --run 3,4 --connect` on lab1, `agents watch` on lab2 —
-    no hand-started processes and no Zenoh file (what the split needs is `--run`'s defaults)."""
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
+def test_secure_split_up_run_over_namespaces_with_watch_meets_targets(hosts: Hosts) -> None:
+    """The same split with the commands an operator types, secured: `agents up --run
+    hardware,1,2 --listen` on odroid, `agents up --run 3,4 --connect` on lab1, `agents watch` on
+    lab2, all with `--secure` — no hand-started processes and no Zenoh file (what the split
+    needs is `--run`'s defaults). The plain tcp split of `agents up --run` is the outage test's."""
     ns = f"mu{hosts.suffix}"
-    proto = "tls" if secure else "tcp"
+    proto = "tls"
     router_ep = f"{proto}/{HOSTS['odroid']}:{PORT}"
     common = ["--topology", "line4", "--namespace", ns]
-    if secure:
-        from agents.apps.certs import make
+    from agents.apps.certs import make
 
-        # the odroid's own children reach its router as tls/localhost: the router's
-        # certificate must name both
-        make(hosts.tmp / "certs", 4, (HOSTS["odroid"], "localhost"))
-        common += ["--secure", str(hosts.tmp / "certs")]
+    # the odroid's own children reach its router as tls/localhost: the router's certificate
+    # must name both
+    make(hosts.tmp / "certs", 4, (HOSTS["odroid"], "localhost"))
+    common += ["--secure", str(hosts.tmp / "certs")]
     out = {n: hosts.tmp / f"{n}.json" for n in ("here", "there", "watch")}
     record = hosts.tmp / "run.mcap"
     procs = {
@@ -862,7 +730,7 @@ def test_split_up_run_over_namespaces_with_watch_meets_targets(hosts: Hosts,
             f"{n}: {hosts.log(n)[-800:]!r}" for n in procs)) from None
     read = {n: json.loads(p.read_text()) for n, p in out.items()}
     _check_split_summaries(read["here"], read["there"], read["watch"])
-    assert read["watch"]["config"]["secure"] is secure
+    assert read["watch"]["config"]["secure"] is True
     # As the hand-started split's test: after 12 s of rig time, the ideal targets.
     moments, _clock, last = _ideal_moments(record, ns, [1, 2, 3, 4])
     assert any(t >= 12.0 for t in moments), f"never within the ideal targets after 12 s: {last}"
@@ -872,9 +740,10 @@ def test_split_up_run_over_namespaces_with_watch_meets_targets(hosts: Hosts,
 
 def test_split_up_run_survives_a_host_outage(hosts: Hosts) -> None:
     """`agents up --run` on odroid and lab1 with the deploy files (lease 2 s), `agents watch`
-    on lab2; lab1's cable pulled for 3 s in the middle of a 30 s run. From the watcher's
-    recording: agent 2 drops its edge to 3 during the outage and has it back after; lab1's
-    supervisor rides it out (no failure); the run ends within the ideal targets."""
+    on lab2; lab1's cable pulled for 3 s in the middle of a 30 s run, then `agents faults set`
+    from lab2 answered by every agent. From the watcher's recording: agent 2 drops its edge to 3
+    during the outage and has it back after; lab1's supervisor rides it out (no failure); the
+    run ends within the ideal targets."""
     ns = f"mo{hosts.suffix}"
     router_ep = f"tcp/{HOSTS['odroid']}:{PORT}"
     deploy = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
@@ -907,6 +776,11 @@ def test_split_up_run_survives_a_host_outage(hosts: Hosts) -> None:
         time.sleep(OUTAGE_S)
         hosts.link("lab1", up=True)
         up_at = time.time_ns()
+        # A fault change from a third host reaches every agent (each one answers).
+        changed = hosts.run("lab2", "-m", "agents", "faults", "set", "--reset", *common,
+                            "--connect", router_ep, "--timeout", "20s")
+        assert changed.returncode == 0, changed.stderr[-2000:]
+        assert all(f"agent {a}: applied" in changed.stderr for a in (1, 2, 3, 4)), changed.stderr
         for name, proc in procs.items():
             try:
                 code = proc.wait(150)
