@@ -28,12 +28,14 @@ def test_up_control_learns_then_tracks_a_circle(tmp_path: Path) -> None:
     assert proc.returncode == 0, err[-3000:]
     data = json.loads(summary.read_text())
     tr = data["tracking"]
-    # Offline the switch comes at 9.3 s and the error is µm/s (tests/test_closed_loop.py);
-    # live, with late ticks on a loaded machine, it comes later and the error is larger.
+    # Offline the team takes over at 11.3 s and the error is µm/s (tests/test_closed_loop.py);
+    # live, late ticks delay commands and the few seconds scored here follow the blend: bounds
+    # for a machine half as fast (measured beside a busy loop: a few mm/s and tens of mrad/s),
+    # still far below the excitation's ±15 cm/s and ±0.6 rad/s about this trajectory.
     assert tr["controlled_from_s"] is not None and tr["controlled_from_s"] < 20.0, tr
-    assert tr["samples"] > 1000
-    assert tr["rms_v_last"] <= 0.02, tr  # m/s
-    assert tr["rms_omega_last"] <= 0.05, tr  # rad/s
+    assert tr["samples"] > 500
+    assert tr["rms_v_last"] <= 0.03, tr  # m/s
+    assert tr["rms_omega_last"] <= 0.1, tr  # rad/s
     assert "control:" in out + err and "tracking" in out + err  # the final table's line
     modes: dict[int, set[str]] = {}
     commands = 0
