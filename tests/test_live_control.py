@@ -61,7 +61,8 @@ def test_control_options_are_checked_before_anything_starts(tmp_path: Path) -> N
     for args, needle in ((["--control", "--trajectory", str(bad)], "traj.csv:3"),
                          (["--trajectory", "spin:1"], "only apply with --control"),
                          (["--control", "--trajectory", "zigzag"], "unknown trajectory"),
-                         (["--control", "--k-v", "-1"], "k_v")):
+                         (["--control", "--k-v", "-1"], "k_v"),
+                         (["--control", "--estimator", "thesis"], "team ledger")):
         done = subprocess.run([sys.executable, "-m", "agents", "up", *args], capture_output=True,
                               text=True, timeout=60)
         assert done.returncode != 0

@@ -15,6 +15,7 @@ from rich.table import Table
 from agents.apps import cli_options as opt
 from agents.apps.console import err_console, estimates_table, progress_bar
 from agents.control.law import ControlGains
+from agents.estimator import EstimatorConfig
 from agents.runtime.control_link import ControlOptions
 
 log = logging.getLogger(__name__)
@@ -312,8 +313,9 @@ DEFAULT_GAINS = ControlGains()
 
 
 def _control_options(control: bool, trajectory: str, oracle: bool, k_v: float, k_omega: float,
-                     rig: str = "sim") -> ControlOptions | None:
-    """The agents' controller, None without --control; the control options refused without it."""
+                     cfg: EstimatorConfig, rig: str = "sim") -> ControlOptions | None:
+    """The agents' controller, None without --control; the control options refused without it,
+    and --control with an estimator that cannot feed the law (Σ‖z_j‖² needs the team ledger)."""
     if not control:
         changed = [name for name, given in (("--trajectory", trajectory != "hold"),
                                             ("--control-oracle", oracle),
@@ -325,6 +327,9 @@ def _control_options(control: bool, trajectory: str, oracle: bool, k_v: float, k
         return None
     if oracle and rig != "sim":
         raise opt.UsageError("--control-oracle needs the simulated rig's truth (--rig sim)")
+    if cfg.team != "ledger":
+        raise opt.UsageError(f"--control needs an estimator with the team ledger (--estimator "
+                             f"default), not team {cfg.team!r}: the law's Σ‖z_j‖² comes from it")
     return opt.control_options(trajectory, oracle, k_v, k_omega)
 
 
@@ -396,7 +401,7 @@ def up(
     from transport.keys import validate_namespace
 
     topo = opt.topology(topology)
-    opt.estimator_config(estimator, rate, consensus, friction)
+    cfg = opt.estimator_config(estimator, rate, consensus, friction)
     if restart not in ("never", "on-failure"):
         raise opt.UsageError(f"--restart must be 'never' or 'on-failure', got {restart!r}")
     if rig not in ("sim", "rospo"):
@@ -416,7 +421,7 @@ def up(
                              "(join the router of another machine), not both")
     if listen is None:
         listen = "tls/localhost:7447" if secure is not None else "tcp/127.0.0.1:7447"
-    control_opts = _control_options(control, trajectory, control_oracle, k_v, k_omega, rig)
+    control_opts = _control_options(control, trajectory, control_oracle, k_v, k_omega, cfg, rig)
     code = run_up(UpOptions(
         topology_spec=topology, topology=topo, plan=plan,
         fault_args=_fault_args(faults, reorder=reorder, **flags)
@@ -482,7 +487,7 @@ def agent(
             namespace=namespace, connect=eps, zenoh_config=zcfg, plan=plan,
             silence_s=opt.duration(silence, "--silence"), estimate_every=max(1, estimate_every),
             batch_ticks=batch,
-            control=_control_options(control, trajectory, control_oracle, k_v, k_omega)))
+            control=_control_options(control, trajectory, control_oracle, k_v, k_omega, cfg)))
     raise typer.Exit(code)
 
 
