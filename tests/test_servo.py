@@ -267,13 +267,26 @@ def test_board_refusing_limits_fails_the_link() -> None:
     assert bench.session.phase is sp.ServoPhase.FAILED
 
 
-def test_no_answer_fails_after_four_identify_attempts() -> None:
+def test_no_answer_fails_after_eight_identify_attempts() -> None:
     bench = Bench()
     bench.host_quiet = True
     bench.session.connect(bench.t)
-    events = bench.run(2.1)
-    assert bench.session.sent["?"] == 4
+    events = bench.run(4.1)
+    assert bench.session.sent["?"] == 8
     assert [type(e) for e in events] == [sp.ServoLinkFailed]
+
+
+def test_a_board_still_booting_after_its_reset_is_waited_for() -> None:
+    """An Arduino resets when its port opens: nothing it is sent in the first 1.8 s arrives
+    (the bootloader is running); the identify sent after that is answered."""
+    bench = Bench()
+    bench.host_quiet = True
+    bench.session.connect(bench.t)
+    assert bench.run(1.8) == []
+    bench.host_quiet = False
+    events = bench.run(0.8)
+    assert [type(e) for e in events] == [sp.ServoIdentified, sp.ServoConfigured]
+    assert bench.session.phase is sp.ServoPhase.READY
 
 
 def test_malformed_frames_flag_rx_error_in_feedback() -> None:

@@ -351,7 +351,9 @@ class ServoConfig:
     feedback_period_ms: int = 20
     failsafe_timeout_ms: int = 500
     failsafe_mode: FailsafeMode = FailsafeMode.HOLD
-    identify_attempts: int = 4
+    # An Arduino resets when its port opens (DTR) and its bootloader waits 1.5-2 s before the
+    # sketch answers: identify for 4 s, not 2.
+    identify_attempts: int = 8
     identify_interval_s: float = 0.5
     config_attempts: int = 4
     config_resend_s: float = 0.25
