@@ -361,6 +361,28 @@ async def test_open_loop_excitation_turns_the_platform(emulated: EmulatedRig,
     assert rig.stop_reasons == [] and commands_received(emulated, "g") >= 4
 
 
+async def test_motors_wait_for_the_servo_boards_feedback(emulated: EmulatedRig,
+                                                         armed: RospoRig) -> None:
+    """Armed, tracked and commanded, but the servo board's feedback has stopped: nothing starts
+    (the safety check would stop the motors at once); they start when it flows again."""
+    rig = armed
+    board = emulated.servo_board
+    with emulated.servo_server.lock:
+        board.poll = lambda now: b""  # type: ignore[method-assign]  # the board goes quiet
+    ticker = Ticker(rig)
+    command = tangential(emulated, 0.3)
+    assert rig.servo is not None
+    await ticker.run(dict, lambda tick: rig.servo is not None and not rig.servo.link_ok)
+    start = ticker.k
+    await ticker.run(command, lambda tick: ticker.k > start + 400)  # ~1 s of commands
+    assert commands_received(emulated, "g") == 0 and rig.esc is not None
+    assert rig.esc.phase is ep.Phase.IDLE and rig.stop_reasons == []
+    with emulated.servo_server.lock:
+        del board.poll  # talking again
+    await ticker.run(command, running(rig))
+    assert rig.stop_reasons == []
+
+
 async def test_learning_agents_leave_their_turrets_to_the_excitation(emulated: EmulatedRig,
                                                                     armed: RospoRig) -> None:
     """Closed loop with every agent still learning (weight 0): the rig's excitation drives the

@@ -490,6 +490,8 @@ class RospoRig:
             servo_angles[channel - 1] = angle
         servo.set_angles(servo_angles)
         if esc.phase is ep.Phase.IDLE and self._start_task is None:
+            if servo.feedback is None or not servo.link_ok:
+                return  # motors start once the servo board's feedback flows, as mocap does
             self._start_task = asyncio.get_running_loop().create_task(self._start_motors())
         if esc.phase in (ep.Phase.STARTING, ep.Phase.RUNNING):
             oldest = min(self._command_t[a] for a in self.agents)
