@@ -34,8 +34,7 @@ class LaggedStages:
     mean:      the team's mean inputs (f̃x N, f̃y N, η̃ N·m) of the newest fed interval
     """
 
-    __slots__ = ("_fed_k", "_fed_theta", "_fric_cache", "_lag", "_obs_cache", "_omega_at",
-                 "_start_t", "cfg",
+    __slots__ = ("_fed_k", "_fed_theta", "_lag", "_obs_cache", "_omega_at", "_start_t", "cfg",
                  "ledger", "mass", "mean", "n", "observer", "reported", "theta")
 
     def __init__(self, cfg: EstimatorConfig, n_agents: int, ledger: Ledger) -> None:
@@ -54,7 +53,6 @@ class LaggedStages:
         self.mass: MassRegression | None = None
         self.reported = False  # the observer's ẑ_C and Ĵ are good enough to report
         self._obs_cache: tuple[float, Vec2 | None, float | None] = (-1.0, None, None)
-        self._fric_cache: tuple[float, tuple[float | None, float | None]] = (-1.0, (None, None))
 
     # -- the agent's own history ------------------------------------------------------------------
     def turn(self, rate: float, dt: float) -> None:
@@ -222,9 +220,7 @@ class LaggedStages:
         b = k_w = beta = k_c = None
         frac = self.cfg.friction_report_frac
         if obs is not None and self.reported:
-            if self._fric_cache[0] != obs.elapsed:
-                self._fric_cache = (obs.elapsed, obs.rot_friction(frac))
-            b, k_w = self._fric_cache[1]
+            b, k_w = obs.rot_friction(frac)
         if self.mass_estimate() is not None and self.mass is not None:
             beta, k_c = self.mass.lin_friction(frac)
         return beta, k_c, b, k_w

@@ -144,6 +144,10 @@ class KalmanCoMObserver(CoMObserver):
         self.elapsed = 0.0
         # Excitation scales for the friction report: Σ ω² dt, Σ τ̂_C² dt (N·m)², Σ dt.
         self._sum_w2 = self._sum_tau2 = self._sum_t = 0.0
+        # rot_friction of (elapsed, report_frac): the state moves once per fed block, the
+        # estimate is read every tick
+        self._fric_cache: tuple[float, float, tuple[float | None, float | None]] = (
+            -1.0, -1.0, (None, None))
 
     def step(self, y_meas: float | None, y_rot: float, u: tuple[float, float, float],
              dt: float) -> None:
@@ -269,6 +273,9 @@ class KalmanCoMObserver(CoMObserver):
         `report_frac` of the rms torque about C applied so far (docs/friction.md)."""
         if not self.friction or self._sum_t <= 0.0:
             return None, None
+        cache = self._fric_cache
+        if cache[0] == self.elapsed and cache[1] == report_frac:
+            return cache[2]
         x, P = self.x, self.P
         inv_j = self.inv_inertia
         tau_rms = math.sqrt(self._sum_tau2 / self._sum_t)
@@ -280,7 +287,9 @@ class KalmanCoMObserver(CoMObserver):
             var = (P[idx][idx] - 2.0 * value * P[idx][3] + value * value * P[3][3]) / (inv_j * inv_j)
             std = math.sqrt(max(var, 0.0))
             out.append(value if std * scale <= report_frac * tau_rms else None)
-        return out[0], out[1]
+        result = (out[0], out[1])
+        self._fric_cache = (self.elapsed, report_frac, result)
+        return result
 
     def bridge_gap(self, angle: float, omega: float) -> None:
         """Cross a stretch whose inputs are unknown (a partition): z_C/J turns with the body by
