@@ -72,7 +72,7 @@ class ControlLink:
             law_in, est_t = self._from_truth() if complete else (None, None)
         else:
             est_t = est.t if law_in is not None else None
-        command = self.controller.step(est.t, law_in, est_t, hops if complete else [])
+        command = self.controller.step(est.t, law_in, est_t, hops)
         share.aux["ctl"] = (float(self.controller.hops),)
         self.last = command
         return command

@@ -26,6 +26,8 @@ class TrackingScore:
     _sum_w: float = 0.0
     _count: int = 0
     _recent: deque[tuple[float, float, float]] = field(default_factory=deque)
+    _recent_v: float = 0.0  # the sums over _recent, kept as it moves
+    _recent_w: float = 0.0
     saturated: dict[str, int] = field(default_factory=dict)
 
     def add(self, t: float, v_c: Vec2, omega: float, v_d: Vec2, omega_d: float,
@@ -44,8 +46,12 @@ class TrackingScore:
         self._count += 1
         recent = self._recent
         recent.append((t, ev * ev, ew * ew))
+        self._recent_v += ev * ev
+        self._recent_w += ew * ew
         while recent and recent[0][0] < t - self.window_s:
-            recent.popleft()
+            _, old_v, old_w = recent.popleft()
+            self._recent_v -= old_v
+            self._recent_w -= old_w
 
     def to_dict(self) -> dict[str, Any]:
         """The summary's ``tracking`` block (m/s, rad/s, s)."""
@@ -56,8 +62,8 @@ class TrackingScore:
             out["rms_v_all"] = math.sqrt(self._sum_v / self._count)
             out["rms_omega_all"] = math.sqrt(self._sum_w / self._count)
             n = len(self._recent)
-            out["rms_v_last"] = math.sqrt(sum(s[1] for s in self._recent) / n)
-            out["rms_omega_last"] = math.sqrt(sum(s[2] for s in self._recent) / n)
+            out["rms_v_last"] = math.sqrt(max(self._recent_v, 0.0) / n)
+            out["rms_omega_last"] = math.sqrt(max(self._recent_w, 0.0) / n)
         else:
             out.update(rms_v_all=None, rms_omega_all=None, rms_v_last=None, rms_omega_last=None)
         return out
