@@ -565,6 +565,16 @@ def _ideal_moments(record: Path, ns: str, agents: list[int]
     return moments, clock, last
 
 
+def _wait_all(hosts: Hosts, procs: dict[str, subprocess.Popen]) -> None:
+    """Every command of a split run ends, with status 0 (each gets 150 s)."""
+    for name, proc in procs.items():
+        try:
+            code = proc.wait(150)
+        except subprocess.TimeoutExpired:
+            code = None
+        assert code == 0, f"{name} ended with {code}: {hosts.log(name)[-3000:]}"
+
+
 def _check_split_summaries(here: dict[str, Any], there: dict[str, Any],
                            watched: dict[str, Any]) -> None:
     """Each supervisor sums up its own agents; the watcher the whole team; all saw the end."""
@@ -719,12 +729,7 @@ def test_secure_split_up_run_over_namespaces_with_watch_meets_targets(hosts: Hos
             "--summary", str(out["watch"]))),
     }
     try:
-        for name, proc in procs.items():
-            try:
-                code = proc.wait(150)
-            except subprocess.TimeoutExpired:
-                code = None
-            assert code == 0, f"{name} ended with {code}: {hosts.log(name)[-3000:]}"
+        _wait_all(hosts, procs)
     except AssertionError as exc:
         raise AssertionError(f"{exc}\n" + "; ".join(
             f"{n}: {hosts.log(n)[-800:]!r}" for n in procs)) from None
@@ -781,12 +786,7 @@ def test_split_up_run_survives_a_host_outage(hosts: Hosts) -> None:
                             "--connect", router_ep, "--timeout", "20s")
         assert changed.returncode == 0, changed.stderr[-2000:]
         assert all(f"agent {a}: applied" in changed.stderr for a in (1, 2, 3, 4)), changed.stderr
-        for name, proc in procs.items():
-            try:
-                code = proc.wait(150)
-            except subprocess.TimeoutExpired:
-                code = None
-            assert code == 0, f"{name} ended with {code}: {hosts.log(name)[-3000:]}"
+        _wait_all(hosts, procs)
     except AssertionError as exc:
         raise AssertionError(f"{exc}\n" + "; ".join(
             f"{n}: {hosts.log(n)[-800:]!r}" for n in procs)) from None
