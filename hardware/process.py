@@ -52,7 +52,14 @@ from typing import Any
 
 import zenoh
 
-from hardware.backend import Command, ForceCommand, RigBackend, RigTick
+from hardware.backend import (
+    Command,
+    CommandError,
+    ForceCommand,
+    RigBackend,
+    RigTick,
+    command_parts,
+)
 from hardware.processes import PARENT_ENV, supervisor_gone
 from hardware.ticker import PeriodicThread
 from transport import codec, keys
@@ -273,14 +280,15 @@ class _Run:
         msg = codec.decode_or_count("command", item.payload, self.rejects, item.key)
         if msg is None:
             return
-        f, w = msg["f"], msg.get("w", 1.0)
-        if not 0.0 <= w <= 1.0:
-            self.rejects.add("command: weight outside [0, 1]", item.key)
+        try:  # the backends' own check, here at the boundary, counted by reason
+            f, w = command_parts(ForceCommand(tuple(msg["f"]), msg.get("w", 1.0)))
+        except CommandError as exc:
+            self.rejects.add(f"command: {exc.reason}", item.key)
             return
         if msg["k"] < self.command_k.get(agent, -1):
             self.rejects.add("command: older than the one applied", item.key)
             return
-        self.commands[agent] = ForceCommand((float(f[0]), float(f[1])), float(w))
+        self.commands[agent] = ForceCommand(f, w)
         self.command_k[agent] = msg["k"]
 
     def _on_alive(self, key: str, alive: bool) -> None:
