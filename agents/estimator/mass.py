@@ -107,10 +107,12 @@ class FilteredMassRegression(MassRegression):
         if self.p >= 3:
             speed = math.hypot(vp[0], vp[1])
             if self.v_smooth > 0.0:
-                if speed > 0.0:
-                    g = dt * math.tanh(speed / self.v_smooth) / speed
-                    blk[0][2] -= g * vp[0]
-                    blk[1][2] -= g * vp[1]
+                # The trapezoid rule here too: s(v) turns within a few ticks near v = 0, where a
+                # rectangle's error is first order in Ts and biased with the acceleration.
+                s0x, s0y = _smooth_sign(vp, self.v_smooth)
+                s1x, s1y = _smooth_sign(v_c, self.v_smooth)
+                blk[0][2] -= 0.5 * dt * (s0x + s1x)
+                blk[1][2] -= 0.5 * dt * (s0y + s1y)
             elif speed > 1e-3:
                 blk[0][2] -= dt * vp[0] / speed
                 blk[1][2] -= dt * vp[1] / speed
@@ -220,6 +222,15 @@ class FilteredMassRegression(MassRegression):
         if inv00 is None:
             return None
         return math.sqrt(sigma2 * inv00) / self.theta[0]
+
+
+def _smooth_sign(v: Vec2, v_smooth: float) -> Vec2:
+    """s(v) = tanh(‖v‖/v_s) v/‖v‖ (dimensionless; docs/friction.md), 0 at rest."""
+    speed = math.hypot(v[0], v[1])
+    if speed <= 0.0:
+        return 0.0, 0.0
+    g = math.tanh(speed / v_smooth) / speed
+    return g * v[0], g * v[1]
 
 
 class DifferencedMassRegression(MassRegression):
