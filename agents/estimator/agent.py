@@ -38,7 +38,7 @@ from agents.estimator.ledger import Ledger, Record
 from agents.estimator.mass import MassRegression, new_mass_regression
 from agents.estimator.messages import Estimate, Measurement, Share
 from agents.estimator.observer import CoMObserver, new_observer
-from agents.estimator.omega import RateTracker
+from agents.estimator.omega import RatePredictor, RateTracker
 from agents.estimator.planar import ZERO, Vec2, rotate
 from agents.estimator.velocity import com_velocity
 
@@ -73,6 +73,7 @@ class AgentEstimator:
         "_obs_queue",
         "_obs_time",
         "_observer_reported",
+        "_omega_new",
         "_omega_sample_t",
         "_rot_c",
         "_rot_dt",
@@ -120,7 +121,14 @@ class AgentEstimator:
         # ẑ_i; None while a late joiner waits for its edges (it then takes no part in stage 5).
         self.z: Vec2 | None = ZERO
         self._first_contact = True
-        self.omega_tracker = RateTracker(config.omega_filter_hz, config.omega_damping)
+        # Stage 6: the Kalman predictor on per-edge samples (default), or the α-β tracker on their
+        # mean (also the thesis's pass-through, omega_filter_hz = 0).
+        self.omega_tracker: RatePredictor | RateTracker = \
+            RatePredictor(config.omega_jerk_psd, config.omega_noise_floor, config.omega_models) \
+            if config.omega_predictor == "kalman" and config.omega_filter_hz > 0.0 \
+            else RateTracker(config.omega_filter_hz, config.omega_damping)
+        self._omega_new: list[tuple[float, float]] | None = \
+            [] if isinstance(self.omega_tracker, RatePredictor) else None
         self.omega_raw: float | None = None
         self._omega_sample_t: float | None = None
         self.edges_ready_at: float | None = None
@@ -222,7 +230,13 @@ class AgentEstimator:
                 continue
             _, t_s, v_i, _ = mine
             vel = share.vel
-            self.edges[j].add_sample(t_s, (v_i[0] - vel[0], v_i[1] - vel[1]))
+            zdot = (v_i[0] - vel[0], v_i[1] - vel[1])
+            edge = self.edges[j]
+            edge.add_sample(t_s, zdot)
+            new = self._omega_new
+            if new is not None and edge.last_t == t_s and edge.ready and edge.omega is not None \
+                    and zdot[0] * zdot[0] + zdot[1] * zdot[1] >= self.cfg.zdot_min ** 2:
+                new.append((t_s, edge.omega))  # stage 6's term of this very tick (fresh ω_ij)
 
     def _antisymmetric_edge(self, j: int, view: Share, own_now: Vec2 | None,
                             t: float) -> Vec2 | None:
@@ -247,7 +261,15 @@ class AgentEstimator:
         """Stage 6: when the edges brought a new sample, their mean ω (`omega_raw`, rad/s) into
         the tracker. Only edges sampled within _OMEGA_SAMPLE_SPREAD_S of the newest count: one
         whose samples stopped (cut, lost, far later than the others) would hold the mean at its
-        old ω. Returns (new sample?, its instant)."""
+        old ω. Returns (new sample?, its instant). The Kalman predictor instead gets every edge's
+        new sample at its own tick, oldest first: the mean dates a late edge's ω at the newest
+        edge's tick, ω̇ × the difference off (mrad/s under jitter)."""
+        new = self._omega_new
+        if new:
+            new.sort()
+            for t_s, omega in new:
+                self.omega_tracker.update(t_s, omega)
+            new.clear()
         edges = [self.edges[j] for j in self.neighbours]
         sample_t = max((e.last_t for e in edges if e.last_t is not None), default=None)
         if sample_t is None or sample_t == self._omega_sample_t:
@@ -258,7 +280,8 @@ class AgentEstimator:
             return False, sample_t
         self.omega_raw = sum(omegas) / len(omegas)
         self._omega_sample_t = sample_t
-        self.omega_tracker.update(sample_t, self.omega_raw)
+        if self._omega_new is None:
+            self.omega_tracker.update(sample_t, self.omega_raw)
         return True, sample_t
 
     # -- the step with team "ledger" (delay-tolerant, default) ------------------------------------
@@ -273,7 +296,10 @@ class AgentEstimator:
         dt = t - self.t if self.t is not None else cfg.ts
         self._remember(k, t, meas.vel)
         changed = self._receive_records(ledger, inbox) if inbox else False
-        omega_prev = self.omega_tracker.at(t)
+        # The body's turn over the tick just ended, [t - dt, t], is ω(t - dt/2) dt to O(dt³):
+        # ω̂ at t would put every rotated state ω̇ dt/2 ahead (0.4 mrad/s with the default
+        # excitation — the size of the rest of ω̂'s error once it is predicted over the delay).
+        omega_prev = self.omega_tracker.at(t - 0.5 * dt)
         rate = omega_prev if omega_prev is not None else 0.0
         lag.turn(rate, dt)
         raw = {j: self.edges[j].z_at(t) for j in self.neighbours}  # stage 4, own ends
@@ -281,7 +307,7 @@ class AgentEstimator:
         new_omega, sample_t = self._rate_sample()
         if new_omega and sample_t is not None and self.omega_raw is not None:
             lag.note_omega_sample(sample_t, self.omega_raw)
-        omega_hat = self.omega_tracker.at(t)
+        omega_hat = self.omega_tracker.present(t)
         z = self._ledger_centroid(lag, rate, dt, changed)
         own = self._own_record(ledger, meas, z, raw)
         centroid_ok = self._ledger_readiness(ledger, t)
@@ -371,7 +397,7 @@ class AgentEstimator:
         self._hist[k % HISTORY_TICKS] = (k, t, meas.vel, raw)
         z = self._centroid_iteration(k, t, dt, terms, terms_views, all_ready)
         new_omega, sample_t = self._rate_sample()
-        omega_hat = self.omega_tracker.at(t)
+        omega_hat = self.omega_tracker.present(t)
         cons = self._consensus_iteration(k, meas, z, heard)
         mean = cons.value
         n = self.n

@@ -63,6 +63,18 @@ class EstimatorConfig:
       omega_filter_hz    natural frequency of the α-β tracking filter on the averaged per-edge ω
                          (0: no filter, as the thesis). Lower: less noise, more lag when ω̈ ≠ 0.
       omega_damping      its damping ratio.
+      omega_predictor    "kalman" (default): every per-edge sample, at its own tick, into Kalman
+                         filters on (ω, ω̇, ω̈) with the samples' noise learnt from them, each
+                         predicting ω at the present over the samples' age — on a late network the
+                         newest sample is one delay old; the one whose past predictions the exact
+                         samples bear out best is reported (omega.py `RatePredictor`,
+                         docs/delay-tolerance.md). "alpha-beta": the α-β tracker above on the
+                         edges' mean. omega_filter_hz = 0 passes the mean through either way.
+      omega_jerk_psd     "kalman": spectral density q of the white jerk ω⃛ ((rad/s³)²/s) of the
+                         smoothest filter; the others have 10, 100, … times it. Larger q: sharper
+                         prediction, more noise; smaller: lag where ω̈ changes.
+      omega_models       "kalman": how many filters (q spans omega_jerk_psd × 10^(models-1)).
+      omega_noise_floor  "kalman": the least measurement noise std (rad/s) the filters assume.
 
     Stage 9: observer of z_C and J (`observer`)
       "kalman"  (default) the thesis's observer structure (eq. 5.10) on the linear time-varying model
@@ -163,6 +175,10 @@ class EstimatorConfig:
 
     omega_filter_hz: float = 5.0
     omega_damping: float = 0.8
+    omega_predictor: str = "kalman"
+    omega_jerk_psd: float = 0.03
+    omega_models: int = 4
+    omega_noise_floor: float = 1e-4
 
     observer: str = "kalman"
     observer_ke: float = 1.0
@@ -199,6 +215,7 @@ class EstimatorConfig:
         choices = {
             "edge_method": ("arc", "thesis"),
             "sign_method": ("rate", "complementary"),
+            "omega_predictor": ("kalman", "alpha-beta"),
             "observer": ("kalman", "thesis"),
             "mass_method": ("filtered", "differenced"),
             "mass_friction": ("none", "viscous", "coulomb"),
@@ -214,6 +231,9 @@ class EstimatorConfig:
             raise ValueError("estimator consensus_order must be between 1 and 6")
         if self.ledger_block_ticks < 1 or self.ledger_window < 1 or self.ledger_relay_every < 1:
             raise ValueError("estimator ledger block, window and relay period must be at least 1")
+        if self.omega_models < 1 or self.omega_jerk_psd <= 0 or self.omega_noise_floor <= 0:
+            raise ValueError("estimator omega_models must be at least 1, omega_jerk_psd and "
+                             "omega_noise_floor positive")
         if self.ts <= 0:
             raise ValueError("estimator ts must be positive")
         if self.friction_v_smooth <= 0 or self.friction_w_smooth <= 0:
