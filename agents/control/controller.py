@@ -21,12 +21,21 @@ n − 1 hops, the whole team, is complete; the switch is latched once made.
 Safety: a missing or stale estimate (older than `stale_s`, or without one of m, J, v̂_C, ω̂, ẑ_i,
 ẑ_C, S) makes the command 0 N at once — never the last value. Otherwise the command moves toward
 the law's force by at most `max_force_rate` N/s.
+
+Integral agreement: the law splits the team's wrench assuming every agent asks for the same u_c and
+u_ω. Each agent's integral terms start at the end of its own blend (a few ticks apart) and
+integrate its own v̂_C, ω̂, so left alone they differ for good: nothing in the common error sees
+their differences. Those differences are a force pattern δu_i at arms z_i that turn with the load,
+a disturbance at the turning rate (line4, circle at 0.4 rad/s: 16 µm/s and 16 µrad/s of the
+oracle's error). Each agent therefore also pulls its integrals toward its neighbours' (sent in its
+share): İ_i = e_i + k_agree Σ_j (I_j − I_i). The pull is antisymmetric, so it moves no team sum; the
+differences decay with the graph's Laplacian, the mean is still set by the common error.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from agents.control.law import ControlGains, Desired, LoadEstimate, control_force, ramp_towards
@@ -49,6 +58,7 @@ class ControllerOptions:
     """gains: the law's k_v, k_ω (1/s); k_vi, k_omega_i: integral gains (1/s²) on the same errors,
     which reject what the law does not model — wheel friction above all — added to the desired
     accelerations, each term bounded by a_i_max (m/s²) and alpha_i_max (rad/s²) against windup;
+    k_agree: the pull of each integral toward the neighbours' (1/s, per neighbour; 0: none);
     blend_s: the learning → control ramp (s); max_force_rate: the fastest a command may change
     (N/s); stale_s: an estimate older than this (s, rig time) zeros the command."""
 
@@ -57,6 +67,7 @@ class ControllerOptions:
     k_omega_i: float = 2.0
     a_i_max: float = 0.5
     alpha_i_max: float = 2.0
+    k_agree: float = 1.0
     blend_s: float = 2.0
     max_force_rate: float = 20.0
     stale_s: float = 0.1
@@ -67,7 +78,7 @@ class ControllerOptions:
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"controller option {name} must be a positive number, "
                                  f"got {value!r}")
-        for name in ("k_vi", "k_omega_i"):
+        for name in ("k_vi", "k_omega_i", "k_agree"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"controller option {name} must be a non-negative number, "
@@ -88,6 +99,10 @@ class Command:
 
 def _clamped(x: float, limit: float) -> float:
     return limit if x > limit else -limit if x < -limit else x
+
+
+Integrals = tuple[float, float, float]
+"""An agent's integral states (∫e_vx dt m, ∫e_vy dt m, ∫e_ω dt rad), as its neighbours see them."""
 
 
 def readiness_hops(own_complete: bool, neighbours: Iterable[int | None], n: int) -> int:
@@ -119,11 +134,25 @@ class AgentController:
         self._primed = False
         self.integral_v: Vec2 = _ZERO  # ∫(v_c^d − v̂_c) dt since the switch (m)
         self.integral_omega = 0.0  # ∫(ω^d − ω̂) dt (rad)
+        self._neighbour_integrals: Sequence[Integrals] = ()
+
+    @property
+    def integrating(self) -> bool:
+        """Whether the integral terms run (from the end of the blend on)."""
+        return self.mode == CONTROL
+
+    @property
+    def integrals(self) -> Integrals:
+        """(∫e_vx, ∫e_vy, ∫e_ω) (m, m, rad): what the neighbours' integrals are pulled toward."""
+        return self.integral_v[0], self.integral_v[1], self.integral_omega
 
     def step(self, t: float, est: LoadEstimate | None, est_t: float | None,
-             neighbour_hops: Iterable[int | None]) -> Command:
+             neighbour_hops: Iterable[int | None],
+             neighbour_integrals: Sequence[Integrals] = ()) -> Command:
         """Tick at rig time t (s): `est` the law's inputs as of `est_t` (None when incomplete);
-        the neighbours' newest hop counts. Returns the command."""
+        the neighbours' newest hop counts and the integrals of those already integrating (their
+        newest, however old). Returns the command."""
+        self._neighbour_integrals = neighbour_integrals
         opts = self.options
         dt = t - self.t if self.t is not None else 0.0
         self.t = t
@@ -158,14 +187,28 @@ class AgentController:
         held where its term reaches its bound (no windup)."""
         o = self.options
         ex, ey = desired.v[0] - est.v_c[0], desired.v[1] - est.v_c[1]
+        ew = desired.omega - est.omega
         if self.mode != CONTROL:
             dt = 0.0  # integrate from the end of the blend: its transient is not friction
+        elif o.k_agree and self._neighbour_integrals:
+            # the pull toward the neighbours' integrals (module docstring), explicit Euler; its
+            # rate k_agree · degree is far below 1/dt
+            own_x, own_y = self.integral_v
+            own_w = self.integral_omega
+            gx = gy = gw = 0.0
+            for jx, jy, jw in self._neighbour_integrals:
+                gx += jx - own_x
+                gy += jy - own_y
+                gw += jw - own_w
+            ex += o.k_agree * gx
+            ey += o.k_agree * gy
+            ew += o.k_agree * gw
         ix, iy = self.integral_v
         ix, iy = ix + ex * dt, iy + ey * dt
         if o.k_vi:
             cap = o.a_i_max / o.k_vi
             ix, iy = _clamped(ix, cap), _clamped(iy, cap)
-        iw = self.integral_omega + (desired.omega - est.omega) * dt
+        iw = self.integral_omega + ew * dt
         if o.k_omega_i:
             iw = _clamped(iw, o.alpha_i_max / o.k_omega_i)
         self.integral_v, self.integral_omega = (ix, iy), iw

@@ -21,16 +21,21 @@ linear in ξ with time-varying coefficients:
   1/(kg·m²). Prior ξ(0) = (0, 0, ω̂0, 1/j_init), P(0) = diag(100, 100, σ², 100) (diffuse:
   |z_C|/J and 1/J up to ~10).
 
-  Transition over a step of Δ (s) with the block's mean rate y and inputs u held (`predict`), the
-  second-order expansion F = I + A Δ + (A Δ)²/2 (error ~(|A| Δ)³, 1e-8 here), exactly:
+  Transition over a step of Δ (s) with the block's mean rate y and inputs u held (`predict`): the
+  exact F = exp(A Δ) of that held model (`_transition`),
 
-      F = [[ c,                  -s,                  0, 0    ],      c = 1 - y² Δ²/2
-           [ s,                   c,                  0, 0    ],      s = y Δ
-           [ u2 Δ - u1 y Δ²/2,  -u1 Δ - u2 y Δ²/2,    1, u3 Δ ],
-           [ 0,                   0,                  0, 1    ]]
+      F = [[ c,                  -s,                  0, 0    ],      c = cos(y Δ), s = sin(y Δ)
+           [ s,                   c,                  0, 0    ],      C = ∫₀^Δ cos(y τ) dτ = s/y
+           [ u2 C - u1 D,       -u1 C - u2 D,         1, u3 Δ ],      D = ∫₀^Δ sin(y τ) dτ
+           [ 0,                   0,                  0, 1    ]]          = (1 - c)/y
 
-  (rows 1-2 turn z_C/J with the body, row 3 integrates ω̇ = (z_C × f̃ + η̃)/J); in units, F's
-  row 3 maps ξ1,2 (1/(kg·m)) and ξ4 (1/(kg·m²)) to rad/s through N·s and N·m·s.
+  (rows 1-2 turn z_C/J with the body, row 3 integrates ω̇ = (z_C × f̃ + η̃)/J over the turn); in
+  units, F's row 3 maps ξ1,2 (1/(kg·m)) and ξ4 (1/(kg·m²)) to rad/s through N·s and N·m·s. The
+  rotation must be exact, not the expansion I + A Δ + (A Δ)²/2 (c = 1 - y²Δ²/2, s = y Δ): that
+  turns ẑ_C by y Δ + (y Δ)³/6 per step, ω³Δ²/6 too fast (4 µrad/s at 0.4 rad/s in 20 ms steps,
+  7e-5 rad/s at 1 rad/s), and once the filter is confident (its P of ξ1,2 small, no process
+  noise on the parameters) nothing pulls the estimate back: ẑ_C's error grew by 0.8 µm/s on a
+  steady turn at 0.4 rad/s (|z_C| 18 cm), 30 µm a minute.
   Process noise Q = diag(0, 0, q Δ, 0): only ω is driven (q = `obs_omega_q`, rad²/s³, which covers
   the input errors); the parameters are constants. P ← F P Fᵀ + Q.
 
@@ -67,8 +72,8 @@ class CoMObserver:
 
     def step(self, y_meas: float | None, y_rot: float, u: tuple[float, float, float],
              dt: float) -> None:
-        """One tick of dt (s): ω measured at its start (rad/s, or None), the filtered ω̂ for the
-        rotation, and the inputs u = (f̃x N, f̃y N, η̃ N·m) held over it."""
+        """One tick of dt (s): ω measured at its start (rad/s, or None), the filtered ω̂ at its
+        end for the rotation (rad/s), and the inputs u = (f̃x N, f̃y N, η̃ N·m) held over it."""
         raise NotImplementedError
 
     def bridge_gap(self, angle: float, omega: float) -> None:
@@ -121,6 +126,23 @@ def new_observer(cfg: EstimatorConfig, omega0: float) -> CoMObserver:
                              k=cfg.observer_k)
 
 
+def _transition(y: float, u1: float, u2: float, dt: float) -> tuple[float, float, float, float]:
+    """The exact rotation and input-coupling entries of F = exp(A Δ) over dt = Δ (s) at the rate y
+    (rad/s) with the force u = (u1, u2) (N) held (module docstring): (c, s, F[3,1], F[3,2]) with
+    c = cos(y Δ), s = sin(y Δ), F[3,1] = u2 C - u1 D, F[3,2] = -u1 C - u2 D, C = ∫₀^Δ cos(y τ) dτ
+    and D = ∫₀^Δ sin(y τ) dτ (s); F[3,·] in rad/s per 1/(kg·m)."""
+    phi = y * dt
+    c, s = math.cos(phi), math.sin(phi)
+    if abs(phi) < 1e-4:  # the series, where s/y and (1 - c)/y would lose digits
+        big_c = dt * (1.0 - phi * phi / 6.0)
+        big_d = 0.5 * dt * phi * (1.0 - phi * phi / 12.0)
+    else:
+        half = math.sin(0.5 * phi)
+        big_c = s / y
+        big_d = 2.0 * half * half / y
+    return c, s, u2 * big_c - u1 * big_d, -u1 * big_c - u2 * big_d
+
+
 class KalmanCoMObserver(CoMObserver):
     """Kalman-gain version of eq. 5.10 (F, H, Q above). Units: ξ1,2 in 1/(kg·m), ξ3 rad/s,
     ξ4 1/(kg·m²)."""
@@ -142,6 +164,7 @@ class KalmanCoMObserver(CoMObserver):
         self.r = meas_std * meas_std
         self.omega_q = omega_q
         self.elapsed = 0.0
+        self._prev_rot: float | None = None  # the rate passed with the previous tick (rad/s)
         # Excitation scales for the friction report: Σ ω² dt, Σ τ̂_C² dt (N·m)², Σ dt.
         self._sum_w2 = self._sum_tau2 = self._sum_t = 0.0
         # rot_friction of (elapsed, report_frac): the state moves once per fed block, the
@@ -152,7 +175,14 @@ class KalmanCoMObserver(CoMObserver):
     def step(self, y_meas: float | None, y_rot: float, u: tuple[float, float, float],
              dt: float) -> None:
         """One tick into the open block; at the block's end: predict to the mean time of its ω
-        measurements, correct with their mean, predict to the block's end (or only predict)."""
+        measurements, correct with their mean, predict to the block's end (or only predict).
+
+        The block turns ẑ_C/J by its ticks' turns, each the trapezoid of the rates at the tick's
+        two ends (the previous tick's y_rot and this one's, rad/s). With the end rate alone the
+        turn is that of half a tick later whenever ω changes; the filter fits ẑ_C's angle to
+        that timing, an error |z_C| ω · 1 ms along the turn that, once confident, it keeps (line4
+        closed loop, 0.4 rad/s: ẑ_C 57 µm off at the take-over with the end rate, 40 µm with
+        the trapezoid)."""
         if y_meas is not None:
             self._blk_y += y_meas
             self._blk_ty += self._blk_t
@@ -161,7 +191,9 @@ class KalmanCoMObserver(CoMObserver):
         bu[0] += u[0] * dt
         bu[1] += u[1] * dt
         bu[2] += u[2] * dt
-        self._blk_rot += y_rot * dt
+        prev = self._prev_rot if self._prev_rot is not None else y_rot
+        self._prev_rot = y_rot
+        self._blk_rot += 0.5 * (prev + y_rot) * dt  # the tick's turn: trapezoid of its ends' rates
         self._blk_t += dt
         if self._blk_t >= self.period_s * (1.0 - 1e-9):
             T = self._blk_t
@@ -203,11 +235,7 @@ class KalmanCoMObserver(CoMObserver):
             self._predict_friction(y_rot, u, dt)
             return
         u1, u2, u3 = u
-        h = 0.5 * dt * dt
-        c = 1.0 - y_rot * y_rot * h
-        sn = y_rot * dt
-        p20 = u2 * dt - u1 * y_rot * h
-        p21 = -u1 * dt - u2 * y_rot * h
+        c, sn, p20, p21 = _transition(y_rot, u1, u2, dt)
         p23 = u3 * dt
         x = self.x
         x0, x1 = x[0], x[1]
@@ -233,13 +261,9 @@ class KalmanCoMObserver(CoMObserver):
         """`predict` for the 6-state model ξ = (z_C/J, ω, 1/J, b/J, K_ω/J):
         ω̇ = ξ1 u2 - ξ2 u1 + ξ4 u3 - ξ5 ω - ξ6 s(ω), s(ω) = tanh(ω/ω_s) (rad/s²)."""
         u1, u2, u3 = u
-        h = 0.5 * dt * dt
-        c = 1.0 - y_rot * y_rot * h
-        sn = y_rot * dt
+        c, sn, p20, p21 = _transition(y_rot, u1, u2, dt)
         x = self.x
         w = x[2]
-        p20 = u2 * dt - u1 * y_rot * h
-        p21 = -u1 * dt - u2 * y_rot * h
         p23 = u3 * dt
         p24 = -w * dt
         p25 = -math.tanh(w / self.w_smooth) * dt
@@ -303,6 +327,7 @@ class KalmanCoMObserver(CoMObserver):
         P[0], P[1] = ([c * a - s * b for a, b in zip(P[0], P[1])],
                       [s * a + c * b for a, b in zip(P[0], P[1])])
         x[2] = omega
+        self._prev_rot = None
         for j in range(self.p):
             P[2][j] = P[j][2] = 0.0
         P[2][2] = 10.0 * self.r
