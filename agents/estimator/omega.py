@@ -167,57 +167,70 @@ class RateModel:
     beyond `horizon` s (a quadratic extrapolated for seconds is not an estimate).
     """
 
-    __slots__ = ("_p", "accel", "horizon", "jerk", "q", "rate", "t")
+    # The covariance is six float attributes, not a list: compiled (mypyc), a list boxes every
+    # element, and this runs for every model on every edge sample.
+    __slots__ = ("accel", "horizon", "jerk", "p00", "p01", "p02", "p11", "p12", "p22", "q",
+                 "rate", "started", "t_s")
 
     def __init__(self, jerk_psd: float, horizon_s: float) -> None:
         self.q = jerk_psd
         self.horizon = horizon_s
-        self.t: float | None = None
+        self.started = False
+        self.t_s = 0.0  # the state's instant (s), once started
         self.rate = 0.0
         self.accel = 0.0
         self.jerk = 0.0
-        # Covariance of (ω, ω̇, ω̈), upper triangle: p00 p01 p02 p11 p12 p22.
-        self._p = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        # Covariance of (ω, ω̇, ω̈), upper triangle.
+        self.p00 = self.p01 = self.p02 = self.p11 = self.p12 = self.p22 = 0.0
+
+    @property
+    def t(self) -> float | None:
+        """Instant of the newest sample (s), None before the first."""
+        return self.t_s if self.started else None
 
     def _restart(self, t: float, measured: float, r: float) -> None:
-        self.t, self.rate, self.accel, self.jerk = t, measured, 0.0, 0.0
-        self._p = [r, 0.0, 0.0, RESTART_ACCEL_VAR, 0.0, RESTART_JERK_VAR]
+        self.started = True
+        self.t_s, self.rate, self.accel, self.jerk = t, measured, 0.0, 0.0
+        self.p00, self.p01, self.p02 = r, 0.0, 0.0
+        self.p11, self.p12, self.p22 = RESTART_ACCEL_VAR, 0.0, RESTART_JERK_VAR
 
     def _predict(self, dt: float) -> None:
         """State and covariance dt (s) ahead: x ← F x, P ← F P Fᵀ + Q."""
         h = 0.5 * dt * dt
         self.rate += self.accel * dt + self.jerk * h
         self.accel += self.jerk * dt
-        p00, p01, p02, p11, p12, p22 = self._p
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        p11, p12, p22 = self.p11, self.p12, self.p22
         a02 = p02 + dt * p12 + h * p22  # (F P)[0][2], and below the rest of F P Fᵀ
         a12 = p12 + dt * p22
         a01 = p01 + dt * p11 + h * p12
         a11 = p11 + dt * p12
         q = self.q
         d3 = dt * dt * dt
-        self._p = [p00 + dt * p01 + h * p02 + dt * a01 + h * a02 + q * d3 * dt * dt / 20.0,
-                   a01 + dt * a02 + q * d3 * dt / 8.0,
-                   a02 + q * d3 / 6.0,
-                   a11 + dt * a12 + q * d3 / 3.0,
-                   a12 + q * h,
-                   p22 + q * dt]
+        self.p00 = p00 + dt * p01 + h * p02 + dt * a01 + h * a02 + q * d3 * dt * dt / 20.0
+        self.p01 = a01 + dt * a02 + q * d3 * dt / 8.0
+        self.p02 = a02 + q * d3 / 6.0
+        self.p11 = a11 + dt * a12 + q * d3 / 3.0
+        self.p12 = a12 + q * h
+        self.p22 = p22 + q * dt
 
     def update(self, t: float, measured: float, r: float) -> None:
         """Correct with a sample of ω (rad/s) of instant t (s) and noise variance r
         ((rad/s)²)."""
-        if self.t is None or t - self.t > GAP_RESET_S:
+        if not self.started or t - self.t_s > GAP_RESET_S:
             self._restart(t, measured, r)
             return
-        dt = t - self.t
+        dt = t - self.t_s
         if dt > 0.0:
             self._predict(dt)
-            self.t = t
+            self.t_s = t
             h1 = h2 = 0.0
         else:
             if -dt > OUT_OF_ORDER_S:
                 return
             h1, h2 = dt, 0.5 * dt * dt  # H = (1, −δ, δ²/2) with δ = −dt ≥ 0
-        p00, p01, p02, p11, p12, p22 = self._p
+        p00, p01, p02 = self.p00, self.p01, self.p02
+        p11, p12, p22 = self.p11, self.p12, self.p22
         ph0 = p00 + p01 * h1 + p02 * h2  # P Hᵀ
         ph1 = p01 + p11 * h1 + p12 * h2
         ph2 = p02 + p12 * h1 + p22 * h2
@@ -230,14 +243,14 @@ class RateModel:
         self.rate += k0 * nu
         self.accel += k1 * nu
         self.jerk += k2 * nu
-        self._p = [p00 - k0 * ph0, p01 - k0 * ph1, p02 - k0 * ph2,
-                   p11 - k1 * ph1, p12 - k1 * ph2, p22 - k2 * ph2]
+        self.p00, self.p01, self.p02 = p00 - k0 * ph0, p01 - k0 * ph1, p02 - k0 * ph2
+        self.p11, self.p12, self.p22 = p11 - k1 * ph1, p12 - k1 * ph2, p22 - k2 * ph2
 
     def at(self, t: float) -> float | None:
         """ω̂ (rad/s) predicted to time t (s), None before the first sample."""
-        if self.t is None:
+        if not self.started:
             return None
-        d = t - self.t
+        d = t - self.t_s
         if d > self.horizon:
             d = self.horizon
         return self.rate + (self.accel + 0.5 * self.jerk * d) * d
