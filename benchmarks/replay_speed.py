@@ -36,7 +36,7 @@ STAGES = [
     ("stage 5 centroid", agent_mod, "centroid_step"),
     ("stage 5 flux balance", centroid.CentroidBalance, "add_flux"),
     ("stage 5 flux repair", centroid.CentroidBalance, "correction"),
-    ("stage 6 ω tracker", omega.RateTracker, "update"),
+    ("stage 6 ω predictor", omega.RatePredictor, "update"),
     ("stages 7-8 consensus (balanced)", consensus.BalancedCascade, "step"),
     ("stage 9 observer", observer.KalmanCoMObserver, "step"),
     ("stage 10 v_C", agent_mod, "com_velocity"),

@@ -64,7 +64,7 @@ def test_integrals_agreeing_remove_the_turning_disturbance() -> None:
     disturbance at the turning rate. Pulled together, what remains is the feed-forward's hold
     (~3 µm/s here), several times less."""
     apart_v, apart_w = _track(ControllerOptions(k_agree=0.0))
-    v, w = _track(ControllerOptions())
+    v, w = _track(ControllerOptions(k_agree=1.0))
     assert v < 6e-6 and w < 8e-6
     assert apart_v > 2.0 * v and apart_w > 2.0 * w
 
@@ -73,7 +73,7 @@ def test_agreement_moves_no_team_sum() -> None:
     """Two controllers with different integrals and no tracking error: the pull is antisymmetric,
     so their sum stays and their difference decays (rate 2 k_agree)."""
     traj = parse_trajectory("hold")
-    opts = ControllerOptions()
+    opts = ControllerOptions(k_agree=1.0)
     a, b = AgentController(1, 2, traj, opts), AgentController(2, 2, traj, opts)
     est = LoadEstimate(m=2.0, J=0.5, v_c=(0.0, 0.0), omega=0.0, z_i=(0.2, 0.0), z_c=(0.0, 0.0),
                        spread=0.08, n=2)

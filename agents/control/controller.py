@@ -30,6 +30,8 @@ a disturbance at the turning rate (line4, circle at 0.4 rad/s: 16 µm/s and 16 �
 oracle's error). Each agent therefore also pulls its integrals toward its neighbours' (sent in its
 share): İ_i = e_i + k_agree Σ_j (I_j − I_i). The pull is antisymmetric, so it moves no team sum; the
 differences decay with the graph's Laplacian, the mean is still set by the common error.
+Off by default (k_agree = 0): on the ROSPO profile (friction, actuators, 30 ms delay) k_agree = 1
+made ω's tracking worse, 20.2 → 23.4 mrad/s RMS, against a target of 20 (docs/control.md).
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ class ControllerOptions:
     """gains: the law's k_v, k_ω (1/s); k_vi, k_omega_i: integral gains (1/s²) on the same errors,
     which reject what the law does not model — wheel friction above all — added to the desired
     accelerations, each term bounded by a_i_max (m/s²) and alpha_i_max (rad/s²) against windup;
-    k_agree: the pull of each integral toward the neighbours' (1/s, per neighbour; 0: none);
+    k_agree: the pull of each integral toward the neighbours' (1/s, per neighbour; 0, the
+    default: none — module docstring, "Integral agreement", for why it is off);
     blend_s: the learning → control ramp (s); max_force_rate: the fastest a command may change
     (N/s); stale_s: an estimate older than this (s, rig time) zeros the command."""
 
@@ -67,7 +70,7 @@ class ControllerOptions:
     k_omega_i: float = 2.0
     a_i_max: float = 0.5
     alpha_i_max: float = 2.0
-    k_agree: float = 1.0
+    k_agree: float = 0.0
     blend_s: float = 2.0
     max_force_rate: float = 20.0
     stale_s: float = 0.1
