@@ -110,9 +110,9 @@ def _worst_after(topology: str, load: str | int, plan: FaultPlan, since: float) 
     return run_case(topology, load, 0.0, plan=plan, window_s=60.0 - since)
 
 
-# Twice the noise-free targets (the bound under faults). ω, from the newest edge samples
-# extrapolated over the delay, is held to its own bound below: see the README's delay table.
-_FAULTY = {q: 2 * v for q, v in NOISE_FREE_TARGETS.items() if q != "omega"}
+# Twice the noise-free targets (the bound under faults), ω at the present included: stage 6
+# predicts it over the delay (docs/delay-tolerance.md).
+_FAULTY = {q: 2 * v for q, v in NOISE_FREE_TARGETS.items()}
 
 
 @pytest.mark.slow
@@ -124,7 +124,6 @@ def test_noise_free_accuracy_through_delay_and_loss(topology, load, faults) -> N
     worst = _worst_after(topology, load, FaultPlan(default=faults, seed=3), since=55.0)
     for q, bound in _FAULTY.items():
         assert worst[q] <= bound, (q, worst[q], bound)
-    assert worst["omega"] <= 0.02
 
 
 @pytest.mark.slow
