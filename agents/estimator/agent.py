@@ -234,8 +234,7 @@ class AgentEstimator:
             edge = self.edges[j]
             edge.add_sample(t_s, zdot)
             new = self._omega_new
-            if new is not None and edge.last_t == t_s and edge.ready and edge.omega is not None \
-                    and zdot[0] * zdot[0] + zdot[1] * zdot[1] >= self.cfg.zdot_min ** 2:
+            if new is not None and edge.ready and edge.omega_t == t_s and edge.omega is not None:
                 new.append((t_s, edge.omega))  # stage 6's term of this very tick (fresh ω_ij)
 
     def _antisymmetric_edge(self, j: int, view: Share, own_now: Vec2 | None,

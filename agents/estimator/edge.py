@@ -33,8 +33,8 @@ class EdgeEstimator:
     """Agent i's estimator of the edge towards neighbour j."""
 
     __slots__ = ("_continuous", "_direction_gain", "_last_angle", "_phi", "_phi_hat", "_s",
-                 "_speed", "cfg", "d", "distance", "extrapolate", "last_t", "omega", "ready",
-                 "samples", "sign", "smooth_direction", "turn_rate", "zdot")
+                 "_speed", "cfg", "d", "distance", "extrapolate", "last_t", "omega", "omega_t",
+                 "ready", "samples", "sign", "smooth_direction", "turn_rate", "zdot")
 
     def __init__(self, cfg: EstimatorConfig) -> None:
         self.cfg = cfg
@@ -63,6 +63,7 @@ class EdgeEstimator:
         self._continuous = False
         self.zdot: Vec2 | None = None
         self.omega: float | None = None
+        self.omega_t: float | None = None  # the tick (s) whose velocities gave `omega`
         self.d: float | None = None
         self.ready = False
         self.turn_rate = 0.0
@@ -123,6 +124,7 @@ class EdgeEstimator:
             # Stage 6 term: ω_ij = (Q ẑ_ij)ᵀ ż_ij / ‖ẑ_ij‖² = (Q ŷ)ᵀ ż / d, d = -turn·|d|.
             c, s = math.cos(self._phi_hat), math.sin(self._phi_hat)
             self.omega = (s * zx - c * zy) / (turn * abs_d)
+            self.omega_t = t
 
     # -- outputs -----------------------------------------------------------------------------
     def _publish(self) -> None:

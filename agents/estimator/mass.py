@@ -77,6 +77,7 @@ class FilteredMassRegression(MassRegression):
         self.period_s = period_s
         self._v_start: Vec2 | None = None
         self._v_prev: Vec2 = (0.0, 0.0)
+        self._s_prev: Vec2 = (0.0, 0.0)  # s(v̂_C) at _v_prev: each tick's is the next one's start
         self._f_prev: Vec2 = (0.0, 0.0)
         self._block = [[0.0] * self.p for _ in range(2)]  # ∫ regressors dt over the block
         self._block_t = 0.0
@@ -93,6 +94,8 @@ class FilteredMassRegression(MassRegression):
         if self._v_start is None:
             self._v_start = self._v_prev = v_c
             self._f_prev = f_total
+            if self.v_smooth > 0.0:
+                self._s_prev = _smooth_sign(v_c, self.v_smooth)
             return
         if dt <= 0:
             return
@@ -105,17 +108,18 @@ class FilteredMassRegression(MassRegression):
             blk[0][1] += 0.5 * dt * (vp[0] + v_c[0])
             blk[1][1] += 0.5 * dt * (vp[1] + v_c[1])
         if self.p >= 3:
-            speed = math.hypot(vp[0], vp[1])
             if self.v_smooth > 0.0:
                 # The trapezoid rule here too: s(v) turns within a few ticks near v = 0, where a
                 # rectangle's error is first order in Ts and biased with the acceleration.
-                s0x, s0y = _smooth_sign(vp, self.v_smooth)
-                s1x, s1y = _smooth_sign(v_c, self.v_smooth)
+                (s0x, s0y), (s1x, s1y) = self._s_prev, _smooth_sign(v_c, self.v_smooth)
+                self._s_prev = (s1x, s1y)
                 blk[0][2] -= 0.5 * dt * (s0x + s1x)
                 blk[1][2] -= 0.5 * dt * (s0y + s1y)
-            elif speed > 1e-3:
-                blk[0][2] -= dt * vp[0] / speed
-                blk[1][2] -= dt * vp[1] / speed
+            else:
+                speed = math.hypot(vp[0], vp[1])
+                if speed > 1e-3:
+                    blk[0][2] -= dt * vp[0] / speed
+                    blk[1][2] -= dt * vp[1] / speed
         self._block_t += dt
         self._v_prev, self._f_prev = v_c, f_total
         if self._block_t >= self.period_s * (1.0 - 1e-9):

@@ -2,13 +2,13 @@
 
 `ControlLink.after_step` takes what the estimator step returned — the share to send and the
 estimate — and returns the agent's `Command`; it also writes the agent's control-readiness hop
-count and its integral states into the share (``aux["ctl"]`` = (c_i, 1 if integrating else 0,
-∫e_vx m, ∫e_vy m, ∫e_ω rad), so they travel, are delayed and lost like the rest of the share) and
-reads the neighbours' from their newest shares (a share with the hop count alone, as before the
-integral agreement, counts as not integrating). The inputs of the law come from the estimate
-and the ledger's Σ_j ‖ẑ_j‖² (`LaggedStages.contact_spread`) — or, for the oracle
-(`--control-oracle`, simulated rigs), from the rig's truth message, so that a run can be compared
-with the best the law can do.
+count into the share (``aux["ctl"]`` = (c_i,), so it travels, is delayed and lost like the rest
+of the share) and reads the neighbours' from their newest shares. With the integral agreement on
+(`k_agree` > 0) the tuple also carries the integral states, (c_i, 1 if integrating else 0,
+∫e_vx m, ∫e_vy m, ∫e_ω rad); a share with the hop count alone counts as not integrating. The
+inputs of the law come from the estimate and the ledger's Σ_j ‖ẑ_j‖²
+(`LaggedStages.contact_spread`) — or, for the oracle (`--control-oracle`, simulated rigs), from
+the rig's truth message, so that a run can be compared with the best the law can do.
 
 Sans-I/O, like the runtime: live and offline drive it the same way.
 """
@@ -63,13 +63,15 @@ class ControlLink:
         """The command for the tick just stepped; tags `share` with the readiness hop count and
         the integral states (module docstring)."""
         views = self.estimator.views
+        ctl = self.controller
+        agree = ctl.options.k_agree > 0.0
         hops: list[int | None] = []
         integrals: list[tuple[float, float, float]] = []
         for j in self.estimator.neighbours:
             view = views.get(j)
             c = view.aux.get("ctl") if view is not None else None
             hops.append(int(c[0]) if c else None)
-            if c is not None and len(c) >= 5 and c[1] > 0.0 and \
+            if agree and c is not None and len(c) >= 5 and c[1] > 0.0 and \
                     all(math.isfinite(x) for x in c[2:5]):
                 integrals.append((c[2], c[3], c[4]))
         law_in = self._from_estimate(est)
@@ -79,10 +81,12 @@ class ControlLink:
             law_in, est_t = self._from_truth() if complete else (None, None)
         else:
             est_t = est.t if law_in is not None else None
-        ctl = self.controller
         command = ctl.step(est.t, law_in, est_t, hops, integrals)
-        ix, iy, iw = ctl.integrals
-        share.aux["ctl"] = (float(ctl.hops), 1.0 if ctl.integrating else 0.0, ix, iy, iw)
+        if agree:
+            ix, iy, iw = ctl.integrals
+            share.aux["ctl"] = (float(ctl.hops), 1.0 if ctl.integrating else 0.0, ix, iy, iw)
+        else:  # the integrals would cross the network for nothing
+            share.aux["ctl"] = (float(ctl.hops),)
         self.last = command
         return command
 
