@@ -224,7 +224,7 @@ def test_messages_that_cannot_be_json_are_counted_not_raised(tmp_path):
         odd = codec.example("meas")
         odd["raw"] = b"\x00\x01"  # an unknown extra of a future sender, not JSON-able
         assert rec.write(keys.meas_key(NS, 1), "meas", odd, 1) is False
-        odd["raw"] = float("nan")
+        odd["raw"] = {"nested": object()}
         assert rec.write(keys.meas_key(NS, 1), "meas", odd, 2) is False
         assert rec.write(keys.meas_key(NS, 1), "meas", codec.example("meas"), 3) is True
     assert rec.rejects.as_dict() == {"meas: not JSON-serialisable": 2}
@@ -357,3 +357,15 @@ async def test_record_from_zenoh(tmp_path):
     meta = read_metadata(path)
     assert meta[recording.CONFIG_METADATA]["topology"] == "line4"
     assert meta[recording.SUMMARY_METADATA] == {"ticks": "20"}
+
+
+def test_a_non_finite_extra_is_stored_as_null(tmp_path):
+    """JSON has no NaN: a future sender's unknown extra that is not finite is kept as null (the
+    validated fields are finite by the codec's rules)."""
+    path = tmp_path / "run.mcap"
+    with Recorder(path, CONFIG) as rec:
+        odd = codec.example("meas")
+        odd["raw"] = float("nan")
+        assert rec.write(keys.meas_key(NS, 1), "meas", odd, 1) is True
+    [(_, _, msg)] = list(read_recording(path))
+    assert msg == {**codec.example("meas"), "raw": None}

@@ -27,6 +27,7 @@ import signal
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,7 @@ from topologies import Topology
 from transport import codec, keys
 from transport.bridge import Publisher, Received, Subscription, subscribe_to_queue, watch_alive
 from transport.faults import FaultPlan
+from transport.polled import PolledSubscription
 from transport.session import (
     client_config,
     local_endpoint,
@@ -124,7 +126,7 @@ class Supervisor:
         self.stop_reason: str | None = None
         self.failed: list[str] = []
         self.rejects = codec.RejectCounter("supervisor")
-        self._subs: list[Any] = []
+        self._feed: RunFeed | None = None
         self._interrupts = 0
         self.overloaded: list[str] = []
         self._child_config: Path | None = None  # split runs: the children's Zenoh file
@@ -275,8 +277,8 @@ class Supervisor:
 
     # -- Zenoh inputs ------------------------------------------------------------------------------
     def _subscribe(self, session: Any, loop: asyncio.AbstractEventLoop) -> None:
-        self._subs += subscribe_run(session, self.opts.namespace, self.state, self.rejects, loop,
-                                    self._on_alive)
+        self._feed = RunFeed(session, self.opts.namespace, self.state, self.rejects, loop,
+                             self._on_alive)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         (self.state.alive.add if alive else self.state.alive.discard)(key)
@@ -356,8 +358,8 @@ class Supervisor:
                 if recording is not None:
                     recording.close(summary, budget_s=RECORD_STOP_BUDGET_S)
                 stop_pub.close()
-                for sub in self._subs:
-                    sub.close()
+                if self._feed is not None:
+                    self._feed.close()
         self._print_end()
         if self.overloaded and o.require_on_time:
             return 1
@@ -418,6 +420,7 @@ class Supervisor:
     async def _watch_once(self, started: float) -> bool:
         """One supervision round (4 per second); False once the run must stop."""
         await asyncio.sleep(0.25)
+        self._poll()
         self._check_children()
         if self.state.stop_requested is not None:
             self.request_stop(self.state.stop_requested)
@@ -446,8 +449,13 @@ class Supervisor:
                               "(its machine is down or cut off)")
 
     # -- the end -----------------------------------------------------------------------------------
+    def _poll(self) -> None:
+        if self._feed is not None:
+            self._feed.poll()
+
     def summary(self) -> dict[str, Any]:
         o = self.opts
+        self._poll()  # the agents' final reports
         restarts = {a: child.restarts for a in o.topology.agents
                     if (child := self.children.get(f"agent {a}")) is not None}
         # A split run's supervisor summarizes its own agents (`agents watch` the whole team).
@@ -479,51 +487,91 @@ class Supervisor:
         err_console.print("\n".join(lines))
 
 
-def subscribe_run(session: Any, ns: str, state: RunState, rejects: codec.RejectCounter,
-                  loop: asyncio.AbstractEventLoop, on_alive: Callable[[str, bool], Any],
-                  on_truth: Callable[[list[dict[str, Any]]], Any] | None = None
-                  ) -> list[Subscription]:
-    """Feed ``state`` from a run's estimates, truth, status and stop messages, and report its
-    liveliness tokens to ``on_alive`` (what `agents up` and `agents watch` show and sum up).
-    ``on_truth`` gets each truth sample's ticks (default: into ``state``)."""
+class RunFeed:
+    """A run's messages into a :class:`RunState`: what `agents up` and `agents watch` show and
+    sum up.
 
-    def decoded(kind: str, handler: Callable[[Received, dict[str, Any]], Any]
-                ) -> Callable[[Received], None]:
+    Estimates, truth and desired motion (hundreds of samples a second) are polled
+    (:mod:`transport.polled`): they wait in Zenoh's ring channels until :meth:`poll`, which
+    the table's round calls four times a second and the summary once more at the end — the
+    table samples, it is not woken for every message. Status, stop messages and liveliness
+    changes (a few a second) come through the loop as they arrive. ``on_truth`` gets each
+    truth sample's ticks (default: into ``state``).
+    """
+
+    def __init__(self, session: Any, ns: str, state: RunState, rejects: codec.RejectCounter,
+                 loop: asyncio.AbstractEventLoop, on_alive: Callable[[str, bool], Any],
+                 on_truth: Callable[[list[dict[str, Any]]], Any] | None = None) -> None:
+        self.ns, self.state, self.rejects = ns, state, rejects
+        self._on_truth = on_truth
+        self._truth = PolledSubscription(session, keys.truth_key(ns))
+        self._estimates = PolledSubscription(session, keys.estimate_wildcard(ns))
+        self._desired = PolledSubscription(session, keys.desired_wildcard(ns))
+        self._subs: list[Subscription] = [
+            subscribe_to_queue(session, keys.status_key(ns), loop,
+                               self._decoded("status", lambda r, m: state.on_status(m))),
+            subscribe_to_queue(session, keys.stop_key(ns), loop,
+                               self._decoded("stop", lambda r, m: state.on_stop(m))),
+            watch_alive(session, keys.alive_wildcard(ns), loop, on_alive),
+        ]
+
+    def _decoded(self, kind: str, handler: Callable[[Received, dict[str, Any]], Any]
+                 ) -> Callable[[Received], None]:
         def on(r: Received) -> None:
-            for msg in codec.decode_batch_or_count(kind, r.payload, rejects, r.key):
+            for msg in codec.decode_batch_or_count(kind, r.payload, self.rejects, r.key):
                 handler(r, msg)
         return on
 
-    def on_estimate(r: Received, msg: dict[str, Any]) -> None:
-        _, agent = keys.parse_key(ns, r.key)
-        if agent is not None:
-            state.on_estimate(agent, msg)
+    def _agent_of(self, r: Received) -> int | None:
+        try:
+            return keys.parse_key(self.ns, r.key)[1]
+        except keys.KeyExprError:
+            return None
 
-    def on_desired(r: Received, msg: dict[str, Any]) -> None:
-        _, agent = keys.parse_key(ns, r.key)
-        if agent is not None:
-            state.on_desired(agent, msg)
+    def poll(self) -> None:
+        """Take in everything that arrived since the last poll. Estimates are taken out before
+        the truth and applied after it, so that every estimate finds its tick's truth."""
+        estimates: list[Received] = []
+        self._estimates.poll(estimates.append)
+        self._truth.poll(self._truth_batch)
+        self._desired.poll(self._decoded("desired", self._on_desired))
+        on_estimate = self._decoded("estimate", self._on_estimate)
+        for r in estimates:
+            on_estimate(r)
 
-    def truth_batch(r: Received) -> None:
-        msgs = codec.decode_batch_or_count("truth", r.payload, rejects, r.key)
-        if on_truth is not None:
-            on_truth(msgs)
+    def _truth_batch(self, r: Received) -> None:
+        msgs = codec.decode_batch_or_count("truth", r.payload, self.rejects, r.key)
+        if self._on_truth is not None:
+            self._on_truth(msgs)
         else:
             for msg in msgs:
-                state.on_truth(msg)
+                self.state.on_truth(msg)
 
-    return [
-        subscribe_to_queue(session, keys.estimate_wildcard(ns), loop,
-                           decoded("estimate", on_estimate)),
-        subscribe_to_queue(session, keys.truth_key(ns), loop, truth_batch),
-        subscribe_to_queue(session, keys.status_key(ns), loop,
-                           decoded("status", lambda r, m: state.on_status(m))),
-        subscribe_to_queue(session, keys.stop_key(ns), loop,
-                           decoded("stop", lambda r, m: state.on_stop(m))),
-        subscribe_to_queue(session, keys.desired_wildcard(ns), loop,
-                           decoded("desired", on_desired)),
-        watch_alive(session, keys.alive_wildcard(ns), loop, on_alive),
-    ]
+    def _on_estimate(self, r: Received, msg: dict[str, Any]) -> None:
+        agent = self._agent_of(r)
+        if agent is not None:
+            self.state.on_estimate(agent, msg)
+
+    def _on_desired(self, r: Received, msg: dict[str, Any]) -> None:
+        agent = self._agent_of(r)
+        if agent is not None:
+            self.state.on_desired(agent, msg)
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        """Samples lost before they reached the state, per reason."""
+        out: Counter[str] = Counter()
+        for sub in (self._truth, self._estimates, self._desired):
+            out.update(sub.dropped)
+        for s in self._subs:
+            out.update(s.dropped)
+        return dict(out)
+
+    def close(self) -> None:
+        for polled in (self._truth, self._estimates, self._desired):
+            polled.close()
+        for sub in self._subs:
+            sub.close()
 
 
 def team_summary(state: RunState, config: Mapping[str, Any], agents: Iterable[int],

@@ -27,12 +27,11 @@ import zenoh
 
 from agents.apps.console import err_console
 from agents.apps.live_table import live_table
-from agents.apps.supervisor import RECORD_STOP_BUDGET_S, subscribe_run, team_summary
+from agents.apps.supervisor import RECORD_STOP_BUDGET_S, RunFeed, team_summary
 from agents.formats.run_state import RunState
 from agents.formats.summary import write_summary
 from topologies import Topology
 from transport import codec, keys
-from transport.bridge import Subscription
 from transport.session import (
     client_config,
     open_session,
@@ -71,7 +70,7 @@ class Watcher:
         self.batch_ticks = 0  # the largest truth batch seen: the run's ticks per message
         self._last_truth: float | None = None
         self._interrupts = 0
-        self._subs: list[Subscription] = []
+        self._feed: RunFeed | None = None
 
     def session_config(self) -> zenoh.Config:
         o = self.opts
@@ -131,8 +130,8 @@ class Watcher:
                 err_console.print(f"agents: error: no router at {', '.join(o.connect)} after "
                                   f"{ROUTER_WAIT_S:.0f} s")
                 return 2
-            self._subs = subscribe_run(session, o.namespace, self.state, self.rejects, loop,
-                                       self._on_alive, on_truth=self._on_truth)
+            self._feed = RunFeed(session, o.namespace, self.state, self.rejects, loop,
+                                 self._on_alive, on_truth=self._on_truth)
             recording = None
             config = self.config_record()
             if o.record is not None:
@@ -150,6 +149,8 @@ class Watcher:
                         and not self.stop_reason.startswith("no truth"):
                     await asyncio.sleep(FINAL_REPORTS_S)
             finally:
+                if self._feed is not None:
+                    self._feed.poll()  # the agents' final reports
                 config = self.config_record() | {"started": config["started"]}
                 summary = team_summary(self.state, config, o.topology.agents, {})
                 summary.update({"stopped": self.stop_reason, "watch_rejected": self.rejects.total,
@@ -160,10 +161,10 @@ class Watcher:
                     # the batch is known only now: a later config record wins for readers
                     from agents.formats.recording import CONFIG_METADATA
 
-                    recording.recorder.add_metadata(CONFIG_METADATA, _strings(config))
+                    recording.add_metadata(CONFIG_METADATA, _strings(config))
                     recording.close(summary, budget_s=RECORD_STOP_BUDGET_S)
-                for sub in self._subs:
-                    sub.close()
+                if self._feed is not None:
+                    self._feed.close()
                 loop.remove_signal_handler(signal.SIGINT)
                 loop.remove_signal_handler(signal.SIGTERM)
         self._print_end()
@@ -196,6 +197,8 @@ class Watcher:
 
     async def _once(self) -> bool:
         await asyncio.sleep(0.25)
+        if self._feed is not None:
+            self._feed.poll()
         self._check_end()
         self.state.update_rates()
         return self.stop_reason is None

@@ -7,7 +7,8 @@ Layout of a recording:
   with a JSON Schema per message kind (schema encoding ``"jsonschema"``, name
   ``rospo.<kind>``), so Foxglove opens and plots them as they are;
 - one MCAP message per tick: a batch (codec version 2) is stored item by item;
-- ``log_time`` = receive wall time (ns since the Unix epoch); ``publish_time`` = the message's
+- ``log_time`` = receive wall time (ns since the Unix epoch; live, the recorder's drain that
+  took the sample, at most ``drain_interval_s`` after it arrived); ``publish_time`` = the message's
   rig time ``t`` in ns when it has one (else the receive time); ``sequence`` = tick ``k``;
 - liveliness changes on the token's own key (schema ``rospo.alive``: ``{"alive": bool}``);
 - payloads that failed to decode, or arrived on a key outside the contract, on the
@@ -25,12 +26,13 @@ every flushed chunk reads back (:func:`read_recording` stops cleanly at the torn
 
 from __future__ import annotations
 
-import asyncio
+import contextlib
 import json
 import logging
 import sys
+import threading
 import time
-from collections import Counter
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -43,7 +45,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from transport import codec, keys
-from transport.bridge import Received, Subscription, subscribe_to_queue, watch_alive
+from transport.bridge import Received
+from transport.polled import PolledSubscription
 
 log = logging.getLogger(__name__)
 
@@ -57,11 +60,28 @@ REJECTED_KIND = "rejected"
 DEFAULT_FLUSH_INTERVAL_S = 0.25  # a SIGKILLed run loses at most ~this, plus the loop's lateness
 DEFAULT_FLUSH_EVERY = 2000
 DEFAULT_CHUNK_SIZE = 256 * 1024
+DEFAULT_DRAIN_INTERVAL_S = 0.05  # the recorder thread takes what arrived this often
+# Samples (a batch is one) waiting between two drains: ~13 s of a line4 run at batch 4, so only
+# a recorder starved for that long loses any (counted).
+DEFAULT_RING_CAPACITY = 20_000
+DRAIN_LIMIT = 2_000  # samples per drain: a stop waits for at most one such drain
 # A record longer than this in a recording is corruption, not data (our chunks are ~256 KiB).
 _RECORD_SIZE_LIMIT = 256 * 1024 * 1024
 
-# One encoder for all messages: json.dumps with options would build a new one per call.
-_to_json = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+try:  # ~10x faster than the standard library on our float-heavy messages (4 900 a second)
+    import orjson
+
+    _json_options = orjson.OPT_NON_STR_KEYS
+
+    def _to_json(msg: Mapping[str, Any]) -> bytes:
+        """Compact JSON; a non-finite float (only in an unknown extra key) is stored as null."""
+        return orjson.dumps(msg, option=_json_options)
+except ImportError:  # a platform without a wheel: the standard library, same JSON
+    _json_encode = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+    def _to_json(msg: Mapping[str, Any]) -> bytes:
+        """Compact JSON; a non-finite float (only in an unknown extra key) is refused."""
+        return _json_encode(msg).encode()
 
 _EXTRA_SCHEMAS: dict[str, dict[str, Any]] = {
     ALIVE_KIND: {
@@ -183,7 +203,7 @@ class Recorder:
             self.rejects.add("recorder closed", topic)
             return False
         try:
-            data = _to_json(msg).encode()
+            data = _to_json(msg)
         except (TypeError, ValueError) as exc:
             # Only unknown extra keys can get here (validated fields are finite numbers, ...).
             self.rejects.add(f"{kind}: not JSON-serialisable", f"{topic}: {exc}")
@@ -269,11 +289,15 @@ class Recorder:
 
 
 class ZenohRecording:
-    """Records every message of a namespace from Zenoh into a :class:`Recorder`.
+    """Records every message of a namespace from Zenoh into a :class:`Recorder`, on a thread of
+    its own.
 
-    Runs in the caller's asyncio loop: samples arrive through :mod:`transport.bridge`, are
-    decoded with the codec (rejected ones go to the :data:`REJECTED_TOPIC` channel and are
-    counted in ``rejects``), and written. A timer flushes during quiet periods.
+    Off the caller's loop: the recorder's thread takes the samples out of one polled
+    subscription (:mod:`transport.polled`: no callback per sample) every ``drain_interval_s``,
+    decodes them with the codec (rejected ones go to the :data:`REJECTED_TOPIC` channel and are
+    counted in ``rejects``) and writes them; a sample's ``log_time`` is the time of the drain
+    that took it (at most ``drain_interval_s`` after its arrival). The caller's loop — the live
+    table, the children's supervision — does no recording work at all.
     """
 
     def __init__(
@@ -281,27 +305,57 @@ class ZenohRecording:
         session: zenoh.Session,
         ns: str,
         recorder: Recorder,
-        loop: asyncio.AbstractEventLoop,
+        *,
+        drain_interval_s: float = DEFAULT_DRAIN_INTERVAL_S,
+        capacity: int = DEFAULT_RING_CAPACITY,
     ) -> None:
         self.ns = keys.validate_namespace(ns)
         self.recorder = recorder
         self.rejects = codec.RejectCounter("recorded payload")
-        self._loop = loop
-        self._timer: asyncio.TimerHandle | None = None
-        self._data: Subscription = subscribe_to_queue(
-            session, keys.all_keys_wildcard(ns), loop, self._on_sample
-        )
-        self._alive: Subscription = watch_alive(
-            session, keys.alive_wildcard(ns), loop, self._on_alive
-        )
-        self._schedule_flush()
+        self._interval = drain_interval_s
+        # The recorder is the thread's; close() and add_metadata() take it over under the lock.
+        self._lock = threading.Lock()
+        self._errors = 0
+        self.largest_backlog = 0  # samples taken by one drain: how far behind the recorder fell
+        self._alive_events: deque[tuple[str, bool, int]] = deque()
+        self._data = PolledSubscription(session, keys.all_keys_wildcard(ns), capacity)
+        put_kind = zenoh.SampleKind.PUT
 
-    def _schedule_flush(self) -> None:
-        self._timer = self._loop.call_later(self.recorder.flush_interval_s, self._on_timer)
+        def on_alive(sample: zenoh.Sample) -> None:  # rare: a callback is fine here
+            self._alive_events.append((str(sample.key_expr), sample.kind == put_kind,
+                                       time.time_ns()))
 
-    def _on_timer(self) -> None:
-        self.recorder.flush_if_due()
-        self._schedule_flush()
+        self._alive: Any = session.liveliness().declare_subscriber(
+            keys.alive_wildcard(ns), on_alive, history=True)
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stopping.is_set():
+            with self._lock:
+                taken = self._drain(limit=DRAIN_LIMIT)
+            if taken < DRAIN_LIMIT:  # caught up: wait for more; else go on (a stop may come)
+                self._stopping.wait(self._interval)
+
+    def _drain(self, *, limit: int | None = None, deadline: float | None = None) -> int:
+        """Write what waits (at most `limit` samples; until `deadline`, the rest counted but
+        not written); returns how many samples were taken."""
+        taken = 0
+        try:
+            events = self._alive_events
+            while events:
+                key, alive, t_ns = events.popleft()
+                self.recorder.write_alive(key, alive, t_ns)
+            taken = self._data.poll(self._on_sample, limit=limit, deadline=deadline)
+            self.largest_backlog = max(self.largest_backlog, taken)
+            self.recorder.flush_if_due()
+        except Exception:
+            # A disk error, say: the run goes on; the recording is as good as what was flushed.
+            self._errors += 1
+            if self._errors == 1:
+                log.exception("recording: writing failed (further errors only counted)")
+        return taken
 
     def _on_sample(self, item: Received) -> None:
         try:
@@ -322,28 +376,39 @@ class ZenohRecording:
         for msg in msgs:  # a batch's ticks one by one: readers only ever see version 1
             self.recorder.write(item.key, kind, msg, item.rx_ns)
 
-    def _on_alive(self, key: str, alive: bool) -> None:
-        self.recorder.write_alive(key, alive, time.time_ns())
-
     @property
     def dropped(self) -> dict[str, int]:
-        """Samples lost between Zenoh and the recorder, per reason."""
-        return dict(Counter(self._data.dropped) + Counter(self._alive.dropped))
+        """Samples not written, per reason ("ring full": the recorder fell behind and the
+        oldest may be lost; "stopped": still waiting when the stop's budget ran out; "write
+        error")."""
+        out = dict(self._data.dropped)
+        if self._errors:
+            out["write error"] = self._errors
+        return out
+
+    def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """Add a metadata record now (any thread)."""
+        with self._lock:
+            self.recorder.add_metadata(name, data)
 
     def close(self, summary: Mapping[str, Any] | None = None,
               budget_s: float | None = None) -> None:
         """Stop recording and finish the file. What already arrived is written first — for at
         most `budget_s` if given; the rest is dropped and counted (``dropped["stopped"]``)."""
-        if self._timer is not None:
-            self._timer.cancel()
-            self._timer = None
-        self._data.close(drain=True, budget_s=budget_s)
-        self._alive.close(drain=True, budget_s=budget_s)
-        lost = self.dropped.get("stopped", 0)
-        if lost:
-            log.warning("recording: %d messages that arrived before the stop were not written "
-                        "(the machine was behind)", lost)
-        self.recorder.close(summary)
+        self._stopping.set()
+        self._thread.join(timeout=None if budget_s is None else budget_s)
+        with self._lock:
+            self._drain(deadline=None if budget_s is None else time.monotonic() + budget_s)
+            self._data.close()
+            with contextlib.suppress(zenoh.ZError):
+                self._alive.undeclare()
+            lost = self.dropped.get("stopped", 0)
+            log.info("recording: %d messages written; at most %d samples waited for a drain",
+                     self.recorder.written, self.largest_backlog)
+            if lost:
+                log.warning("recording: %d messages that arrived before the stop were not "
+                            "written (the machine was behind)", lost)
+            self.recorder.close(summary)
 
     def __enter__(self) -> ZenohRecording:
         return self
@@ -358,18 +423,16 @@ def record_from_zenoh(
     path: str | Path,
     config: Mapping[str, Any],
     *,
-    loop: asyncio.AbstractEventLoop | None = None,
     flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+    drain_interval_s: float = DEFAULT_DRAIN_INTERVAL_S,
 ) -> ZenohRecording:
-    """Start recording namespace ``ns`` to ``path``; call from the loop (or pass ``loop``).
+    """Start recording namespace ``ns`` to ``path`` (on a thread of its own).
 
     Returns the running :class:`ZenohRecording`; ``close(summary)`` ends it.
     """
-    if loop is None:
-        loop = asyncio.get_running_loop()
     recorder = Recorder(path, config, flush_interval_s=flush_interval_s)
     try:
-        return ZenohRecording(session, ns, recorder, loop)
+        return ZenohRecording(session, ns, recorder, drain_interval_s=drain_interval_s)
     except BaseException:
         recorder.close()
         raise
