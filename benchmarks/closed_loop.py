@@ -3,9 +3,11 @@ steers it along a trajectory, offline on the simulated rig (agents.runtime.close
 `agents up --control` runs live), on its own estimates and, for comparison, with the oracle
 (the same law on the truth). RMS |v_C − v_C^d| and |ω − ω^d| over the last 30 s of 100 s.
 
-    python benchmarks/closed_loop.py [--duration 100] [--only line4]
+    python benchmarks/closed_loop.py [--duration 100] [--only line4] [--seeds 5]
 
-Uses both cores; about ten minutes with the compiled build.
+`--seeds N` runs the ROSPO case (mocap noise, network faults) over rig seeds 1..N, the network's
+fault seed 2 + the rig's (seed 1 is the README's run), to show how much of a result is the noise
+draw. Uses both cores; about ten minutes with the compiled build.
 """
 
 from __future__ import annotations
@@ -34,15 +36,15 @@ CASES = [
 ]
 
 
-def run(case: tuple, oracle: bool, duration: float) -> tuple[dict, float]:
+def run(case: tuple, oracle: bool, duration: float, rig_seed: int = 1) -> tuple[dict, float]:
     topology, profile, _, faults, seed = case
     topo = load_topology(topology)
     params = LoadParams.random(seed, topo.n) if seed is not None else None
     start = time.perf_counter()
     result = run_closed_loop(topo, preset("default").with_rate(500.0),
                              ControlOptions(trajectory=CIRCLE, oracle=oracle),
-                             duration_s=duration, profile=profile, params=params,
-                             plan=FaultPlan(default=faults, seed=3), window_s=30.0)
+                             duration_s=duration, profile=profile, params=params, seed=rig_seed,
+                             plan=FaultPlan(default=faults, seed=rig_seed + 2), window_s=30.0)
     return result.tracking, time.perf_counter() - start
 
 
@@ -54,21 +56,27 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=100.0, help="rig time per run, s")
     parser.add_argument("--only", help="run the cases of this topology only")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="run the ROSPO case over rig seeds 1..N (mocap noise, faults)")
     args = parser.parse_args()
+    if args.seeds < 1:
+        parser.error("--seeds must be at least 1")
     cases = [c for c in CASES if args.only is None or c[0] == args.only]
-    jobs = [(c, oracle) for c in cases for oracle in (False, True)]
+    jobs = [(c, oracle, s) for c in cases for s in range(1, (args.seeds if c[1] == "rospo" else 1) + 1)
+            for oracle in (False, True)]
     with ProcessPoolExecutor(max_workers=2) as pool:
         results = list(pool.map(run, [j[0] for j in jobs], [j[1] for j in jobs],
-                                [args.duration] * len(jobs)))
+                                [args.duration] * len(jobs), [j[2] for j in jobs]))
     print(f"trajectory {CIRCLE}, {args.duration:g} s, RMS over the last 30 s")
-    print("| topology | rig | network | law on | switched at s | v mm/s | ω mrad/s | "
+    print("| topology | rig (seed) | network | law on | switched at s | v mm/s | ω mrad/s | "
           "saturated | wall s |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for (case, oracle), (tr, wall) in zip(jobs, results):
+    for (case, oracle, rig_seed), (tr, wall) in zip(jobs, results):
         topology, profile, desc = case[:3]
         sat = ", ".join(f"{k} {v}" for k, v in tr["saturated"].items()) or "-"
         start = tr["controlled_from_s"]
-        print(f"| {topology} | {profile} | {desc} | {'truth (oracle)' if oracle else 'estimates'} "
+        print(f"| {topology} | {profile} ({rig_seed}) | {desc} | "
+              f"{'truth (oracle)' if oracle else 'estimates'} "
               f"| {'never' if start is None else f'{start:.1f}'} | {_mm(tr['rms_v_last'])} | "
               f"{_mm(tr['rms_omega_last'])} | {sat} | {wall:.0f} |")
 

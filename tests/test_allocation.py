@@ -127,9 +127,10 @@ def test_a_one_way_team_cannot_pull_backwards() -> None:
     assert result.wrench_error[0] == pytest.approx(-4.0, abs=1e-4)
 
 
-@pytest.mark.parametrize("model", [ONE_WAY, REVERSIBLE, ThrustModel.unlimited()],
-                         ids=["one-way", "reversible", "unlimited"])
+@pytest.mark.parametrize("model", [ONE_WAY, ThrustModel.unlimited()], ids=["one-way", "unlimited"])
 def test_reachable_requests_are_returned_unchanged(model: ThrustModel) -> None:
+    """ROSPO's one-way turrets all push along body +x: no squeeze reaches every one of them, so
+    the minimum thrust is left to the turret (as without it) and reachable requests pass."""
     rng = random.Random(9)
     positions = placed(LoadParams.rospo(), 1.1)
     for _ in range(50):
@@ -141,6 +142,88 @@ def test_reachable_requests_are_returned_unchanged(model: ThrustModel) -> None:
         result = allocate(desired, positions, 1.1, model)
         assert result.forces == tuple(desired)
         assert not result.saturated and result.wrench_error == (0.0, 0.0, 0.0)
+
+
+def squeeze_sides(positions: list[Vec2], yaw: float) -> list[float]:
+    """+1 where the inward squeeze p̄ − p_i has a component along body +x (a reversible ROSPO
+    turret's servo neutral), else −1."""
+    n = len(positions)
+    cx = sum(p[0] for p in positions) / n
+    cy = sum(p[1] for p in positions) / n
+    return [1.0 if (cx - p[0]) * math.cos(yaw) + (cy - p[1]) * math.sin(yaw) >= 0.0 else -1.0
+            for p in positions]
+
+
+def test_firm_requests_are_returned_unchanged() -> None:
+    """Reversible turrets: requests at least 1.25 f_min along the squeeze's side of neutral (the
+    firm pieces) are returned as they are."""
+    rng = random.Random(9)
+    yaw = 1.1
+    positions = placed(LoadParams.rospo(), yaw)
+    low = 1.25 * REVERSIBLE.min_thrust_n
+    ex, ey = math.cos(yaw), math.sin(yaw)
+    for _ in range(50):
+        desired = []
+        for side in squeeze_sides(positions, yaw):
+            along = low + rng.uniform(0.0, 2.0)
+            across = rng.uniform(-2.0, 2.0)
+            desired.append((side * along * ex - across * ey, side * along * ey + across * ex))
+        result = allocate(desired, positions, yaw, REVERSIBLE)
+        assert result.forces == tuple(desired)
+        assert not result.saturated and result.wrench_error == (0.0, 0.0, 0.0)
+
+
+def test_small_requests_are_lifted_above_the_minimum_thrust_on_a_fixed_side() -> None:
+    """The closed loop's case (docs/control.md): a circle asks for a few tenths of a newton per
+    turret, under f_min ≈ 0.17 N for many of them and in directions that wander. The allocation
+    adds internal forces (same net force and moment) so that every turret pushes with at least
+    1.25 f_min, the turret delivers it exactly (no min_thrust limit), and each rotor keeps the
+    sign of the squeeze's side (never reverses) whatever the request's direction."""
+    rng = random.Random(17)
+    for case in range(200):
+        yaw = rng.uniform(-math.pi, math.pi)
+        positions = placed(LoadParams.rospo(), yaw)
+        sides = squeeze_sides(positions, yaw)
+        desired = [(rng.gauss(0.0, 0.15), rng.gauss(0.0, 0.15)) for _ in range(4)]
+        result = allocate(desired, positions, yaw, REVERSIBLE)
+        assert not result.saturated
+        got, want = wrench(result.forces, positions), wrench(desired, positions)
+        assert max(abs(a - b) for a, b in zip(got, want)) <= 1e-6
+        for g, side in zip(result.forces, sides):
+            assert math.hypot(*g) >= 1.25 * REVERSIBLE.min_thrust_n * (1.0 - 1e-9)
+            cmd = turret_command(g, yaw, REVERSIBLE)
+            assert cmd.limited is None, (case, g)
+            assert cmd.force == pytest.approx(g, abs=1e-9)
+            assert math.copysign(1.0, cmd.rotor_hz) == side
+
+
+def test_the_lift_is_the_least_internal_force() -> None:
+    """The closed-form allocation on the firm pieces is the nearest point: no random internal
+    force that also keeps every turret firm is smaller."""
+    rng = random.Random(23)
+    yaw = 0.7
+    positions = placed(LoadParams.rospo(), yaw)
+    sides = squeeze_sides(positions, yaw)
+    low = 1.25 * REVERSIBLE.min_thrust_n
+    ex, ey = math.cos(yaw), math.sin(yaw)
+
+    def firm(forces: list[Vec2] | tuple[Vec2, ...]) -> bool:
+        return all(side * (g[0] * ex + g[1] * ey) >= low - 1e-9 for g, side in zip(forces, sides))
+
+    for _ in range(20):
+        desired = [(rng.gauss(0.0, 0.15), rng.gauss(0.0, 0.15)) for _ in range(4)]
+        result = allocate(desired, positions, yaw, REVERSIBLE)
+        assert firm(result.forces)
+        change = math.sqrt(sum((g[0] - f[0]) ** 2 + (g[1] - f[1]) ** 2
+                               for g, f in zip(result.forces, desired)))
+        for _ in range(200):
+            k = rng.uniform(0.0, 1.0)
+            other = [(g[0] + 0.3 * k * d[0], g[1] + 0.3 * k * d[1])
+                     for g, d in zip(result.forces, internal(rng, positions))]
+            if firm(other):
+                size = math.sqrt(sum((g[0] - f[0]) ** 2 + (g[1] - f[1]) ** 2
+                                     for g, f in zip(other, desired)))
+                assert size >= change - 1e-9
 
 
 def test_unlimited_returns_any_request_exactly() -> None:

@@ -4,6 +4,7 @@ simulated rig against its exact truth (the live counterpart: tests/test_live_con
 from __future__ import annotations
 
 import math
+import random
 from itertools import pairwise
 
 import pytest
@@ -127,13 +128,52 @@ def test_rospo_sim_allocation_keeps_every_turret_within_its_limits():
     f_max = K_W * SPEED_LIMITS_HZ[1] ** 2
     rig.advance(0, 0.0, {a: (0.0, 0.0) for a in agents})
     asked = {1: (7.0, 0.0), 2: (-3.0, 0.0), 3: (0.0, 0.0), 4: (0.0, 0.0)}
+    sums = [0.0, 0.0]
     for k in range(1, 400):
         tick = rig.advance(k, k / 500, asked)
         for m in tick.meas.values():
             assert math.hypot(*m.f) <= f_max * 1.001
-    net = [sum(m.f[c] for m in tick.meas.values()) for c in (0, 1)]
-    assert net == pytest.approx([4.0, 0.0], abs=0.3)  # delivered (up to the measured yaw)
+        if k >= 150:  # the rotors have spun up
+            for c in (0, 1):
+                sums[c] += sum(m.f[c] for m in tick.meas.values())
+    # Delivered (up to the measured yaw), on average: the platform spins up to 1.4 rad/s under
+    # this torque, and a turret kept just above its minimum thrust swings its direction faster
+    # than its servo's 5 rad/s where its force passes near the minimum (0.7 N off at the end).
+    net = [x / 250 for x in sums]
+    assert net == pytest.approx([4.0, 0.0], abs=0.3)
     assert rig.limit_counts["allocation"] == 0
+
+
+def test_rospo_sim_keeps_small_wandering_commands_clear_of_the_idle():
+    """The circle's case on the ROSPO profile: commands of a few tenths of a newton whose
+    directions wander (the law on noisy estimates). The rig's allocation lifts every turret
+    above its minimum thrust with internal forces on a fixed side of its servo, so no turret
+    idles (no min_thrust limit), no rotor reverses once running, and the team still delivers
+    the net force asked for."""
+    agents = (1, 2, 3, 4)
+    rig = SimRig(agents, "rospo", seed=4)
+    rng = random.Random(8)
+    signs: dict[int, set[float]] = {i: set() for i in range(4)}
+    net_err = []
+    phase = {a: rng.uniform(0.0, 2.0 * math.pi) for a in agents}
+    rate = {a: rng.uniform(1.0, 3.0) for a in agents}  # rad/s: each direction turns round
+    for k in range(1500):
+        t = k / 500
+        asked = {a: (0.12 * math.cos(rate[a] * t + phase[a]), 0.08 * math.sin(rate[a] * t + phase[a]))
+                 for a in agents}
+        tick = rig.advance(k, t, asked)
+        if k >= 250:  # the rotors have spun up
+            for i, w in enumerate(rig.physics.rotor_hz):
+                signs[i].add(math.copysign(1.0, w))
+            want = [sum(f[c] for f in asked.values()) for c in (0, 1)]
+            got = [sum(m.f[c] for m in tick.meas.values()) for c in (0, 1)]
+            net_err.append(math.hypot(want[0] - got[0], want[1] - got[1]))
+    assert rig.limit_counts["min_thrust"] == 0
+    assert rig.limit_counts["allocation"] == 0
+    assert all(len(s) == 1 for s in signs.values()), signs
+    # what is left is the rotors' lag (τ = 50 ms) and the motor data's sampling (100 Hz), not
+    # the idle's surplus (up to 0.17 N a turret: 0.12 N on average without the lift, 0.01 with)
+    assert sum(net_err) / len(net_err) < 0.03
 
 
 # --- whole runs, offline -----------------------------------------------------------------------

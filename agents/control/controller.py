@@ -30,8 +30,11 @@ a disturbance at the turning rate (line4, circle at 0.4 rad/s: 16 µm/s and 16 �
 oracle's error). Each agent therefore also pulls its integrals toward its neighbours' (sent in its
 share): İ_i = e_i + k_agree Σ_j (I_j − I_i). The pull is antisymmetric, so it moves no team sum; the
 differences decay with the graph's Laplacian, the mean is still set by the common error.
-Off by default (k_agree = 0): on the ROSPO profile (friction, actuators, 30 ms delay) k_agree = 1
-made ω's tracking worse, 20.2 → 23.4 mrad/s RMS, against a target of 20 (docs/control.md).
+Off by default (k_agree = 0): on the ideal rig it brings the oracle down more than the law on the
+estimates (line4: 0.016 → 0.0034 mm/s against 0.021 → 0.011), and on the ROSPO profile it made
+ω's tracking worse (20.2 → 23.4 mrad/s RMS) while the turrets idled and reversed; since the
+allocation keeps them clear of that it helps there (1.64 → 0.77 mrad/s, rig seed 1;
+docs/control.md).
 """
 
 from __future__ import annotations
