@@ -13,12 +13,19 @@ children first.
 It needs privilege: root, ``CAP_SYS_NICE``, or an ``RLIMIT_RTPRIO`` at least the priority (the
 systemd unit's ``LimitRTPRIO=``). Without it the process carries on with normal scheduling and
 says so once.
+
+:func:`device_priority` is for a process that stands in for separate hardware (the emulated
+rig's devices): a real Flight-Ctrl, servo board or Motive never waits for the host's CPU, so
+their emulation must not lose its CPU to the host's ordinary processes either. It asks for
+``SCHED_FIFO``, else a lower nice value, else nothing — quietly, as an emulator is not the rig.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +54,64 @@ def enter_realtime(priority: int) -> str:
                            f"{priority})")
     log.info("real-time scheduling: SCHED_FIFO priority %d for %d threads", priority, done)
     return f"SCHED_FIFO {priority}"
+
+
+DEVICE_NICE = -10
+"""Nice value of an emulated device's process when ``SCHED_FIFO`` is not permitted (or not
+asked for): ahead of the host's ordinary processes (nice 0) in the fair scheduler."""
+
+
+def device_priority(priority: int, nice: int = DEVICE_NICE) -> str:
+    """Every thread of this process under ``SCHED_FIFO`` at ``priority`` (1-99; 0 = do not
+    try), or else at nice value ``nice``, or else left alone; returns what was done
+    ("SCHED_FIFO 20", "nice -10", "normal (...)"). Never raises on missing privilege and only
+    logs at INFO: the emulated devices run either way, only less like separate hardware."""
+    if not 0 <= priority <= MAX_PRIORITY:
+        raise ValueError(f"real-time priority must be 0-{MAX_PRIORITY}, got {priority}")
+    tids = _threads()
+    if tids is None:
+        log.info("device priority: no per-thread scheduling on this system; left as is")
+        return "normal (not available on this system)"
+    if priority and hasattr(os, "sched_setscheduler"):
+        param = os.sched_param(priority)
+
+        def fifo(tid: int) -> None:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+
+        if _set_all(tids, fifo):
+            log.info("device priority: SCHED_FIFO %d for %d threads", priority, len(tids))
+            return f"SCHED_FIFO {priority}"
+    # Linux's nice value is per thread: set it on each one (later threads inherit it).
+    if _set_all(tids, lambda tid: os.setpriority(os.PRIO_PROCESS, tid, nice)):
+        log.info("device priority: nice %d for %d threads", nice, len(tids))
+        return f"nice {nice}"
+    log.info("device priority: neither SCHED_FIFO %d nor nice %d permitted; normal "
+             "scheduling", priority, nice)
+    return "normal (not permitted)"
+
+
+def _threads() -> list[int] | None:
+    if not os.path.isdir("/proc/self/task"):
+        return None
+    return sorted(int(t) for t in os.listdir("/proc/self/task"))
+
+
+def _set_all(tids: list[int], apply: Callable[[int], None]) -> bool:
+    """``apply`` to every thread; False (and every thread given back to normal scheduling) if
+    one was refused: half a process raised is an inversion waiting to happen."""
+    for tid in tids:
+        try:
+            apply(tid)
+        except ProcessLookupError:
+            continue  # a thread that ended meanwhile
+        except PermissionError:
+            leave_realtime()
+            for other in tids:
+                with contextlib.suppress(OSError):
+                    if os.getpriority(os.PRIO_PROCESS, other) < 0:
+                        os.setpriority(os.PRIO_PROCESS, other, 0)
+            return False
+    return True
 
 
 def leave_realtime() -> None:

@@ -16,9 +16,13 @@ from pathlib import Path
 
 import pytest
 
-from hardware.realtime import enter_realtime, leave_realtime
+from hardware.realtime import device_priority, enter_realtime, leave_realtime
 from hardware.rospo.config import load_rig_config
-from hardware.rospo.emulated_process import EmulatedRigProcess, start_emulated_process
+from hardware.rospo.emulated_process import (
+    EmulatedRigProcess,
+    device_priority_for,
+    start_emulated_process,
+)
 from hardware.rospo.rig import RospoRig
 from hardware.rospo.truth_link import TruthDatagramError, decode_truth, encode_truth
 from hardware.sim.load import Truth
@@ -199,21 +203,76 @@ def test_a_priority_out_of_range_is_refused() -> None:
             enter_realtime(bad)
 
 
+def child_policies(pid: int) -> dict[int, tuple[int, int]]:
+    """(policy, priority) of every thread of process ``pid``."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(tid)] = (os.sched_getscheduler(int(tid)),
+                             os.sched_getparam(int(tid)).sched_priority)
+        except ProcessLookupError:
+            continue
+    return out
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO is Linux's")
-async def test_the_backend_runs_real_time_with_its_emulator_child_not() -> None:
+async def test_the_backend_and_its_emulated_devices_run_real_time() -> None:
+    """The hardware process at the configured priority, the emulated devices' process one below
+    it (separate hardware never waits for the host's CPU, nor takes it from the host's
+    real-time loop); the child was started before the backend went real-time, and set its
+    own threads."""
     cfg = load_rig_config(EMULATED_TOML)
-    assert cfg.esc.realtime_priority > 0  # what `agents up --rig rospo` uses
+    priority = cfg.esc.realtime_priority
+    assert priority > 1  # what `agents up --rig rospo` uses
+    assert device_priority_for(cfg) == priority - 1
     permitted = sched_fifo_permitted()
     rig = RospoRig(cfg, AGENTS, arm=False)
     async with rig:
         emulated = rig.emulated
         assert isinstance(emulated, EmulatedRigProcess) and emulated.pid is not None
         threads = policies()
+        child = child_policies(emulated.pid)
         if permitted:
-            assert rig.realtime == f"SCHED_FIFO {cfg.esc.realtime_priority}"
+            assert rig.realtime == f"SCHED_FIFO {priority}"
             # the ESC driver's metronome thread was created afterwards: it inherited it
             assert set(threads.values()) == {os.SCHED_FIFO} and len(threads) >= 2
-            assert os.sched_getscheduler(emulated.pid) == os.SCHED_OTHER
+            assert emulated.scheduling == f"SCHED_FIFO {priority - 1}"
+            # every device thread: the two ptys, Motive and the physics, the truth sender
+            assert set(child.values()) == {(os.SCHED_FIFO, priority - 1)} and len(child) >= 3
         else:
             assert rig.realtime is not None and rig.realtime.startswith("normal")
+            assert emulated.scheduling is not None
+            assert not emulated.scheduling.startswith("SCHED_FIFO")
     assert set(policies().values()) == {os.SCHED_OTHER}  # given back on close
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")
+def test_device_priority_without_real_time_lowers_the_nice_value_or_leaves_it() -> None:
+    """``device_priority(0)``: no SCHED_FIFO asked for, a nice value below the host's ordinary
+    processes where permitted, else nothing — never an exception. In a child, not to change
+    the test process."""
+    script = textwrap.dedent("""
+        import os, threading
+        from hardware.realtime import device_priority
+        t = threading.Thread(target=threading.Event().wait, args=(5,), daemon=True)
+        t.start()
+        result = device_priority(0)
+        nices = {os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")}
+        policies = {os.sched_getscheduler(int(tid)) for tid in os.listdir("/proc/self/task")}
+        print(result, sorted(nices), sorted(policies))
+        """)
+    out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    result, _, rest = out.stdout.strip().partition(" [")
+    if result.startswith("nice"):
+        assert result == "nice -10" and rest.startswith("-10]")  # every thread
+    else:
+        assert result == "normal (not permitted)"
+    assert rest.endswith(f"[{os.SCHED_OTHER}]")
+
+
+def test_a_device_priority_out_of_range_is_refused() -> None:
+    for bad in (-1, 100):
+        with pytest.raises(ValueError, match="0-99"):
+            device_priority(bad)

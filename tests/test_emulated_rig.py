@@ -123,6 +123,39 @@ def test_the_command_prints_its_endpoints_serves_them_and_stops_cleanly(tmp_path
     assert b"Traceback" not in err
 
 
+def test_the_command_gives_its_devices_a_priority_and_says_which(tmp_path: Path) -> None:
+    """``--priority 0``: no real time asked for, a lower nice value where permitted (as root
+    here), else normal scheduling — said on a line of its own, and every thread has it."""
+    resolved = tmp_path / "resolved.toml"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hardware.rospo.emulated_rig", "--config", str(EMULATED_TOML),
+         "--write-config", str(resolved), "--priority", "0"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
+    reader = LineReader(proc)
+    try:
+        assert reader.line() == "emulated rig ready"
+        lines = dict(reader.line().split(": ", 1) for _ in range(5))
+        assert set(lines) == {"esc", "servo", "mocap", "scheduling", "config"}
+        assert lines["scheduling"] in ("nice -10", "normal (not permitted)")
+        if lines["scheduling"] == "nice -10":
+            nices = {os.getpriority(os.PRIO_PROCESS, int(tid))
+                     for tid in os.listdir(f"/proc/{proc.pid}/task")}
+            assert nices == {-10}  # the device threads, the physics and the truth sender
+        proc.send_signal(signal.SIGTERM)
+        assert reader.line() == "emulated rig stopped"
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and b"Traceback" not in err
+    bad = subprocess.run(
+        [sys.executable, "-m", "hardware.rospo.emulated_rig", "--config", str(EMULATED_TOML),
+         "--priority", "100"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--priority must be 0-99, got 100" in bad.stderr
+    assert "Traceback" not in bad.stderr
+
+
 def test_the_command_refuses_a_real_rig_file_in_one_line() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "hardware.rospo.emulated_rig", "--config", str(ROSPO_TOML)],

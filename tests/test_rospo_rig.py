@@ -260,8 +260,11 @@ async def test_a_stale_command_ramps_down_then_stops(emulated: EmulatedRig,
     await ticker.run(agent3_silent, lambda tick: bool(rig.stop_reasons))
     (t_stop, reason), = rig.stop_reasons
     assert reason.startswith("command timeout: last set-point")
+    assert "agent 3 sent no fresh command for " in reason  # who missed the deadline
     safety = rig.config.safety  # never earlier than timeout + ramp (later on a busy machine)
     assert t_stop - t_silent >= safety.command_timeout_s + safety.ramp_down_s - 0.01
+    silent = float(reason.split("no fresh command for ")[1].split(" s")[0])
+    assert silent >= safety.command_timeout_s + safety.ramp_down_s - 0.01  # since its last one
     assert ep.Phase.RAMPING_DOWN in ticker.phases[before:]
     await ticker.run(fresh, lambda tick: rotors_stopped(emulated))
     # on the wire: set-points ramped down (never up) to the lowest speed, then x
@@ -302,6 +305,8 @@ async def test_losing_the_platform_in_mocap_stops_the_motors(emulated: EmulatedR
     await ticker.run(fresh, lambda tick: bool(rig.stop_reasons))
     (_, reason), = rig.stop_reasons
     assert reason.startswith("mocap: platform untracked for") and "(> 0.4 s)" in reason
+    # frames kept coming: Motive said so, nobody was late
+    assert "Motive's frames say it is not tracked" in reason
     await ticker.run(fresh, lambda tick: rotors_stopped(emulated))
     assert ticker.ticks[-1].truth is None or not ticker.ticks[-1].status["tracked"]
 
@@ -381,6 +386,85 @@ async def test_motors_wait_for_the_servo_boards_feedback(emulated: EmulatedRig,
         del board.poll  # talking again
     await ticker.run(command, running(rig))
     assert rig.stop_reasons == []
+
+
+async def test_motors_wait_for_the_platform_to_be_tracked(emulated: EmulatedRig) -> None:
+    """Armed and commanded with Motive streaming, but the platform not tracked since before
+    the backend opened: nothing starts and nothing stops (no heading, no direction); once it
+    is tracked, they start."""
+    emulated.hide(emulated.platform_id)
+    async with RospoRig(emulated.config, AGENTS, arm=True) as rig:
+        ticker = Ticker(rig)
+        command = tangential(emulated, 0.3)
+        await ticker.run(command, lambda tick: ticker.k > 400)  # ~1 s of commands
+        assert commands_received(emulated, "g") == 0 and rig.esc is not None
+        assert rig.esc.phase is ep.Phase.IDLE and rig.stop_reasons == []
+        assert not ticker.ticks[-1].status["tracked"]
+        emulated.hide(emulated.platform_id, hidden=False)
+        await ticker.run(command, running(rig))
+        assert rig.stop_reasons == []
+
+
+async def test_a_silent_servo_board_is_named_and_the_rig_loop_found_on_time(
+        emulated: EmulatedRig) -> None:
+    """The board stops answering while the motors run: the stop says the servo board did not
+    answer — here the emulated one, a thread of this process, which the backend was given —
+    and that our loop, ticking every few ms, did look."""
+    async with RospoRig(emulated.config, AGENTS, arm=True, emulated=emulated) as rig:
+        ticker = await start_motors(rig, emulated)
+        with emulated.servo_server.lock:
+            emulated.servo_board.poll = lambda now: b""  # type: ignore[method-assign]
+        await ticker.run(tangential(emulated, 0.3), lambda tick: bool(rig.stop_reasons))
+        (_, reason), = rig.stop_reasons
+        limit = rig.config.safety.servo_timeout_s
+        assert reason.startswith("servo link silent (no feedback) for ")
+        assert f"(> {limit:g} s): the servo board did not answer" in reason
+        assert "a thread of the hardware process" in reason
+        # a loop that ticked every few ms looked in time (a stalled one would be named)
+        assert "rig loop was on time" in reason or "our own loop" in reason
+        await ticker.run(tangential(emulated, 0.3), lambda tick: rotors_stopped(emulated))
+
+
+async def test_a_stalled_rig_loop_is_named_not_the_devices(emulated: EmulatedRig,
+                                                          armed: RospoRig) -> None:
+    """Our own event loop blocked for longer than the command timeout (the devices, threads
+    that keep running, answered all along): the motors stop, and the reason says that our loop
+    did not look in time."""
+    rig = armed
+    ticker = await start_motors(rig, emulated)
+    stall = rig.config.safety.command_timeout_s + 0.3
+    time.sleep(stall)  # blocks the loop: no tick, no read, no ESC command
+    await ticker.run(tangential(emulated, 0.3), lambda tick: bool(rig.stop_reasons))
+    _, reason = rig.stop_reasons[0]
+    assert "our own loop did not look in time: the rig loop was " in reason
+    gap = float(reason.split("the rig loop was ")[1].split(" s")[0])
+    assert gap >= stall - 0.01  # at least the stall (more on a busy machine)
+    await ticker.run(tangential(emulated, 0.3), lambda tick: rotors_stopped(emulated))
+
+
+async def test_ticks_caught_up_back_to_back_still_read_the_devices(emulated: EmulatedRig,
+                                                                   armed: RospoRig) -> None:
+    """The hardware process, behind its schedule, runs late ticks back to back without
+    returning to the event loop; the backend then lets the loop read what the devices sent
+    before each tick, so that a loop busy catching up is not taken for silent devices: for
+    longer than every safety timeout, no stop, frames and feedback keep coming in."""
+    rig = armed
+    ticker = await start_motors(rig, emulated)
+    loop = asyncio.get_running_loop()
+    assert ticker.t0 is not None
+    behind = 0.5  # the ticks' rig time trails the loop by this much from here on
+    command = tangential(emulated, 0.3)
+    safety = rig.config.safety
+    end = loop.time() + 1.5 * max(safety.mocap_timeout_s, safety.servo_timeout_s,
+                                  safety.command_timeout_s + safety.ramp_down_s)
+    frames_before = rig.mocap.stats.frames if rig.mocap is not None else 0
+    while loop.time() < end:
+        tick = await rig.tick(ticker.k, loop.time() - ticker.t0 - behind, command())
+        ticker.k += 1  # no sleep between ticks: back to back, as when catching up
+    assert rig.stop_reasons == [] and tick.status["fault"] is None
+    assert rig.esc is not None and rig.esc.phase is ep.Phase.RUNNING
+    assert rig.mocap is not None and rig.mocap.stats.frames > frames_before + 10
+    assert rig.servo is not None and rig.servo.link_ok
 
 
 async def test_learning_agents_leave_their_turrets_to_the_excitation(emulated: EmulatedRig,

@@ -6,7 +6,13 @@ the backend starts ``python -m hardware.rospo.emulated_rig`` as a child, waits u
 its resolved endpoints, and receives the platform's exact state from it as truth datagrams on
 loopback UDP (`hardware.rospo.truth_link`). The child stops with us: SIGTERM on close, and it
 watches for its parent's death (``--exit-with-parent``), so a killed hardware process leaves no
-emulator behind.
+emulator behind. It runs at one below the hardware process's ``[esc] realtime_priority``
+(``--priority``: ``SCHED_FIFO``, else nice -10, where permitted), as separate hardware never
+waits for the host's CPU (nor takes it from the host's own real-time loop).
+
+At a safety stop the backend asks :meth:`EmulatedRigProcess.health` whether the child was alive,
+when it was last heard from and how long its threads waited for a CPU, to say which side missed
+its deadline (`hardware.rospo.deadlines`).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from pathlib import Path
 
 from hardware.rospo.config import RigConfig, RigConfigError, load_rig_config
 from hardware.rospo.config_toml import rig_config_to_toml
+from hardware.rospo.deadlines import CpuWaitProbe, EmulatorHealth, process_state
 from hardware.rospo.truth_link import TruthDatagramError, decode_truth
 from hardware.sim.load import Truth
 
@@ -57,6 +64,8 @@ class EmulatedRigProcess:
         self._sock.setblocking(False)
         self._proc: subprocess.Popen[bytes] | None = None
         self._closed = False
+        self.scheduling: str | None = None  # what the child's --priority got ("SCHED_FIFO 20")
+        self._cpu: CpuWaitProbe | None = None
 
     def start(self) -> EmulatedRigProcess:
         """Start the child and wait until it serves (:class:`EmulatedProcessError` if not)."""
@@ -64,12 +73,18 @@ class EmulatedRigProcess:
         requested, resolved = folder / "requested.toml", folder / "resolved.toml"
         requested.write_text(rig_config_to_toml(self.requested), encoding="utf-8")
         port = self._sock.getsockname()[1]
+        # The devices get real-time scheduling one step below the hardware process's: ahead of
+        # the agents, the router and any busy loop, as separate hardware never waits for the
+        # host's CPU — yet behind the host's own real-time loop on a shared core, as separate
+        # hardware never takes the host's CPU (at an equal priority, measured: 12 % of the
+        # 1 kHz ESC periods late instead of 0.2-1 %). Without real time, a lower nice value.
         argv = [sys.executable, "-m", "hardware.rospo.emulated_rig", "--config", str(requested),
                 "--write-config", str(resolved), "--truth-to", f"127.0.0.1:{port}",
-                "--exit-with-parent"]
+                "--exit-with-parent", "--priority", str(device_priority_for(self.requested))]
         self._proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=None)
         log.info("emulated rig process started (pid %d)", self._proc.pid)
+        self._cpu = CpuWaitProbe(self._proc.pid)
         try:
             self._wait_ready()
             self.config = load_rig_config(resolved)
@@ -97,6 +112,8 @@ class EmulatedRigProcess:
             buffer += chunk
         for line in buffer.decode(errors="replace").splitlines():
             log.info("emulated rig: %s", line)
+            if line.startswith("scheduling: "):
+                self.scheduling = line.removeprefix("scheduling: ")
 
     def truth_at(self, when: float) -> Truth | None:
         """The platform's exact state at ``time.monotonic()`` instant ``when``, from the newest
@@ -127,6 +144,24 @@ class EmulatedRigProcess:
             if self._latest is None or at >= self._latest[0]:
                 self._latest = (at, truth)
 
+    def sample(self, now: float) -> None:
+        """Keep the child's CPU waits up to date (cheap, at most every 0.1 s; the rig's tick)."""
+        if self._cpu is not None and not self._closed:
+            self._cpu.sample(now)
+
+    def health(self, now: float, window_s: float) -> EmulatorHealth:
+        """What a stop reason says of the child at ``time.monotonic()`` instant ``now``: alive
+        or its exit status, its newest truth datagram's age, and the longest a thread of it
+        waited for a CPU over the last ``window_s``."""
+        self._drain()
+        proc = self._proc
+        code = proc.poll() if proc is not None else None
+        heard = now - self._latest[0] if self._latest is not None else None
+        wait = self._cpu.waited_s(now, window_s) if self._cpu is not None and code is None \
+            else None
+        state = process_state(proc.pid) if proc is not None and code is None else None
+        return EmulatorHealth(self.pid, code, heard, wait, state)
+
     @property
     def closed(self) -> bool:
         return self._closed
@@ -155,6 +190,13 @@ class EmulatedRigProcess:
     @property
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
+
+
+def device_priority_for(config: RigConfig) -> int:
+    """The emulated devices' ``SCHED_FIFO`` priority for a rig file: one below ``[esc]
+    realtime_priority`` (0, i.e. only a lower nice value, when that is 0 or 1)."""
+    priority = config.esc.realtime_priority
+    return priority - 1 if priority > 1 else 0
 
 
 def start_emulated_process(config: RigConfig) -> EmulatedRigProcess:

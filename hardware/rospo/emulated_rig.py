@@ -28,13 +28,17 @@ pty, one for Motive and the physics; returns when everything listens), ``rig.con
 backend, ``rig.close()`` — what the tests do, to reach into the device models. From a shell::
 
     python -m hardware.rospo.emulated_rig --config deploy/rig/emulated.toml [--write-config F]
-        [--truth-to HOST:PORT] [--exit-with-parent]
+        [--truth-to HOST:PORT] [--exit-with-parent] [--priority N]
 
 prints the endpoints (and writes the resolved configuration for another process, e.g.
 ``agents hardware --rig rospo --rig-config F``), then runs until SIGINT/SIGTERM. This is how
 :class:`~hardware.rospo.rig.RospoRig` runs it when its configuration still says "emulated"
 (`hardware.rospo.emulated_process`), with the exact truth sent back over loopback UDP
-(`hardware.rospo.truth_link`).
+(`hardware.rospo.truth_link`). ``--priority N`` gives every thread of the process the scheduling
+separate hardware would have (:func:`hardware.realtime.device_priority`: ``SCHED_FIFO`` N, else
+nice -10, else normal, quietly): real devices never wait for the host's CPU, and an emulator
+starved by the host's ordinary processes (agents, router, a busy loop) stops answering for
+tenths of a second — which the rig's safety timeouts then rightly take for a dead device.
 
 The physics steps at 1 kHz of wall-clock time (exactly to each frame's time, so the poses carry
 no timing jitter of their own; behind time, in at most :data:`MAX_SUBSTEPS` longer steps);
@@ -59,6 +63,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from hardware.forces import ThrustModel
+from hardware.realtime import MAX_PRIORITY, device_priority
 from hardware.rospo.config import (
     EMULATED_PORT,
     RigConfig,
@@ -465,8 +470,14 @@ def main(argv: list[str] | None = None) -> int:
                              "(hardware/rospo/truth_link.py) to HOST:PORT")
     parser.add_argument("--exit-with-parent", action="store_true",
                         help="stop when the process that started this one is gone")
+    parser.add_argument("--priority", type=int, default=None, metavar="N",
+                        help="SCHED_FIFO priority (1-99) for the devices' threads, as separate "
+                             "hardware would have; 0 = only a lower nice value; either only "
+                             "where permitted (default: neither)")
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
+    if args.priority is not None and not 0 <= args.priority <= MAX_PRIORITY:
+        parser.error(f"--priority must be 0-{MAX_PRIORITY}, got {args.priority}")
     parent = os.getppid()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
@@ -481,9 +492,13 @@ def main(argv: list[str] | None = None) -> int:
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         assert rig.endpoints is not None
+        # after start: every device thread exists now (threads made later inherit it)
+        scheduling = device_priority(args.priority) if args.priority is not None else None
         print("emulated rig ready", flush=True)
         for line in rig.endpoints.describe(rig.config):
             print(line, flush=True)
+        if scheduling is not None:
+            print(f"scheduling: {scheduling}", flush=True)
         if args.write_config:
             try:
                 with open(args.write_config, "w", encoding="utf-8") as f:

@@ -308,6 +308,10 @@ class EscDriver:
     def stop_reasons(self) -> list[str]:
         return self.session.stop_reasons
 
+    def frame_age(self, now: float) -> float:
+        """Seconds since the Flight-Ctrl's last frame, at loop time ``now`` (inf before any)."""
+        return self.session.frame_age(now)
+
     # ---- life cycle
 
     async def open(self) -> tk3.FirmwareId:

@@ -237,6 +237,10 @@ class EscSession:
     def stop_reasons(self) -> list[str]:
         return [s.reason for s in self.stops]
 
+    def frame_age(self, now: float) -> float:
+        """Seconds since the last frame from the Flight-Ctrl at ``now`` (inf before any)."""
+        return now - self._last_frame_t
+
     @property
     def rejected_setpoints(self) -> Counter[str]:
         return self._setpoint_rejections.counts

@@ -52,7 +52,13 @@ Safety (docs/design.md; every stop is kept with its rig time in :attr:`RospoRig.
   ``mocap_timeout_s``: motors stopped at once (``x``), and the first stop reason is the status
   ``fault`` (which ends the run, ``hardware/process.py``);
 * :meth:`RospoRig.stop` sends ``x`` before anything else, may be called any number of times, and
-  every stop is final for the run (the ESC session disarms; a new run needs ``--arm`` again).
+  every stop is final for the run (the ESC session disarms; a new run needs ``--arm`` again);
+* a timeout stop (servo feedback, mocap frames, motor data, set-points) says who missed the
+  deadline (:mod:`hardware.rospo.deadlines`): the device — with the emulated rig process's pid,
+  whether it was scheduled, stopped or gone — or our own loop, from its lateness and its CPU
+  waits. Our side is kept from starving the checks: a tick that the hardware process runs
+  behind its schedule (catching up back to back) first lets the loop read what the devices
+  sent, and the emulated devices run at real-time priority (``emulated_process``).
 """
 
 from __future__ import annotations
@@ -62,6 +68,8 @@ import contextlib
 import functools
 import logging
 import math
+import os
+import threading
 from collections import Counter
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -83,6 +91,7 @@ from hardware.rospo import esc_protocol as ep
 from hardware.rospo import servo_protocol as sp
 from hardware.rospo import tk3
 from hardware.rospo.config import RigConfig, RigConfigError, load_rig_config
+from hardware.rospo.deadlines import CpuWaitProbe, LoopWatch, who_missed
 from hardware.rospo.esc import EscDriver, SerialLinkError
 from hardware.rospo.excitation import (
     PushingExcitation,
@@ -108,6 +117,9 @@ STALE_NO_SERVO_FEEDBACK = "no_servo_feedback"
 STALE_NO_YAW = "no_platform_yaw"
 STALE_NO_VELOCITY = "no_velocity"
 VELOCITY_FROM_PLATFORM = "velocity_from_platform"
+
+CATCH_UP_S = 0.005
+"""A tick this far behind its schedule first lets the event loop serve the devices' I/O."""
 
 
 class RigStartError(RuntimeError):
@@ -164,6 +176,14 @@ class RospoRig:
         self._platform_pose: PlanarPose | None = None
         self._platform_seen: float = -math.inf
         self._frame_clock: tuple[float, float] | None = None  # (frames' time, loop time) of a frame
+        self._frame_seen: float = -math.inf  # loop time of the last frame, tracked or not
+        # Who missed a deadline at a safety stop (hardware.rospo.deadlines): this loop's own
+        # ticks, and the CPU waits of the thread that runs it (set when the rig is entered).
+        self._looks = LoopWatch()
+        self._loop_cpu: CpuWaitProbe | None = None
+        self._agents_command = False  # the last tick's commands came from agents (closed loop)
+        self._punctual: float | None = None  # loop time - rig time of the most punctual tick
+        self._setpoint_source: tuple[int, float] | None = None  # oldest agent, its command's time
         # predictions of the current tick, per body: the forces, each contact velocity and the
         # truth all ask for the platform's; dropped with every new loop time and every frame
         self._predictions: dict[int | None, tuple[Vec2, Vec2, float] | None] = {}
@@ -246,14 +266,15 @@ class RospoRig:
                     self._owns_emulated = True
                 cfg = self.config = self._emulated.config
             if cfg.esc.realtime_priority:
-                # after the emulator child (it must not inherit it), before the ESC driver's
-                # threads (they must)
+                # after the emulator child (it must not inherit it: it sets its own, one below,
+                # emulated_process), before the ESC driver's threads (they must)
                 self.realtime = enter_realtime(cfg.esc.realtime_priority)
             await self._open_devices(cfg)
         except BaseException:
             await self._close_all()
             raise
         self._opened = True
+        self._loop_cpu = CpuWaitProbe(os.getpid(), tids=(threading.get_native_id(),))
         if self.arm_requested:
             assert self.esc is not None
             self.esc.arm()
@@ -347,8 +368,60 @@ class RospoRig:
         if isinstance(event, ep.Stopped) and event.reason != self._own_stop:
             # the ESC session stopped by itself (emergency, stale set-point, serial loss, ...)
             self._halted = True
-            self._stops.append((self.rig_time(), event.reason))
-            log.warning("rospo rig: ESC stopped the motors: %s", event.reason)
+            reason = self._explain_esc_stop(event.reason)
+            self._stops.append((self.rig_time(), reason))
+            log.warning("rospo rig: ESC stopped the motors: %s", reason)
+
+    def _explain_esc_stop(self, reason: str) -> str:
+        """The ESC session's stop reason, with who missed the deadline when it was a timeout:
+        the Flight-Ctrl (motor data) or whoever's command was the oldest (set-point)."""
+        try:
+            now = asyncio.get_running_loop().time()
+        except RuntimeError:
+            return reason
+        if reason.startswith("no motor data"):
+            limit = self.config.safety.telemetry_timeout_s
+            return f"{reason}: {self._who_missed('Flight-Ctrl', limit, now)}"
+        if reason.startswith("command timeout") and self._setpoint_source is not None:
+            # the set-point went stale command_timeout_s before the ramp down ended in this stop
+            safety = self.config.safety
+            window = safety.command_timeout_s + safety.ramp_down_s
+            gap = self._looks.longest_gap(now, window)
+            if gap >= 0.5 * safety.command_timeout_s:
+                return (f"{reason}: our own loop did not look in time: the rig loop was "
+                        f"{gap:.2f} s late (hardware process pid {os.getpid()})")
+            agent, at = self._setpoint_source
+            loop = f"the rig loop was on time (late by {1e3 * gap:.0f} ms at most)"
+            if not self._agents_command:
+                return f"{reason}: the excitation fell silent {now - at:.2f} s ago; {loop}"
+            # silent, or late: the hardware process hands on a command more than 0.1 s old as
+            # one unchanging 0 N, which is nothing new here
+            return (f"{reason}: agent {agent} sent no fresh command for {now - at:.2f} s "
+                    f"(silent, or late by more than 0.1 s); {loop}")
+        return reason
+
+    def _who_missed(self, device: str, limit_s: float, now: float) -> str:
+        """hardware.rospo.deadlines.who_missed with what this backend knows."""
+        gap = self._looks.longest_gap(now, limit_s)
+        loop_wait = None
+        if gap >= 0.5 * limit_s and self._loop_cpu is not None:
+            loop_wait = self._loop_cpu.waited_s(now, limit_s)
+        emulated = self._emulated
+        health = getattr(emulated, "health", None)
+        try:
+            report = health(now, limit_s) if health is not None else None
+        except Exception:  # a description must never turn a stop into a crash
+            log.debug("emulated rig health unavailable", exc_info=True)
+            report = None
+        in_process = emulated is not None and health is None
+        peer: tuple[str, float] | None = None
+        if device == "servo board" and self.esc is not None:
+            peer = ("Flight-Ctrl", self.esc.frame_age(now))
+        elif device == "Flight-Ctrl" and self.servo is not None:
+            peer = ("servo board", self.servo.feedback_age(now))
+        return who_missed(device, limit_s, loop_gap_s=gap, loop_wait_s=loop_wait,
+                          hardware_pid=os.getpid(), emulator=report, in_process=in_process,
+                          serial_peer=peer)
 
     def _on_models(self, models: ModelDefinitions) -> None:
         if self.mocap is None:
@@ -364,6 +437,7 @@ class RospoRig:
             return
         latency = frame.latency_s if frame.latency_s is not None and 0.0 <= frame.latency_s < 0.1 else 0.0
         self._frame_clock = (frame.time_s + latency, frame.received_at)
+        self._frame_seen = frame.received_at
         self._predictions_at = None
         ours = {bodies.platform, *(b for b in bodies.turrets if b is not None)}
         poses = {i: p for i, p in frame.bodies.items() if i in ours}
@@ -377,9 +451,22 @@ class RospoRig:
     # ------------------------------------------------------------------ the tick
 
     async def tick(self, k: int, t: float, commands: dict[int, Vec2] | None) -> RigTick:
-        loop_now = asyncio.get_running_loop().time()
+        loop = asyncio.get_running_loop()
+        loop_now = loop.time()
+        behind = self._behind(loop_now, t)
+        if behind > CATCH_UP_S:
+            # The hardware process catches up late ticks back to back, never returning to the
+            # loop: the devices' bytes and Motive's frames would wait unread behind them, and
+            # the safety checks below take the devices for silent. Let the loop serve its I/O
+            # first (two turns: in the first, this task runs again before the I/O callbacks).
+            await asyncio.sleep(0)
+            await asyncio.sleep(0)
+            loop_now = loop.time()
         self._t, self._t_loop = t, loop_now
+        self._looks.look(loop_now, behind)
+        self._agents_command = commands is not None
         if self._opened:
+            self._sample_cpu(loop_now)
             self._check_safety(loop_now)
         exciting = self._opened and commands is None and self.arm_requested and not self._halted
         # Against an emulated rig the truth is its physics (exact; None until the emulator
@@ -402,6 +489,21 @@ class RospoRig:
         truth = exact.as_message() if exact is not None else mocap
         return RigTick(k, t, meas, truth, self._status(loop_now))
 
+    def _behind(self, loop_now: float, t: float) -> float:
+        """How far this tick is behind its schedule (s): loop time minus rig time against the
+        smallest difference seen, i.e. the most punctual tick."""
+        offset = loop_now - t
+        if self._punctual is None or offset < self._punctual:
+            self._punctual = offset
+        return offset - self._punctual
+
+    def _sample_cpu(self, loop_now: float) -> None:
+        if self._loop_cpu is not None:
+            self._loop_cpu.sample(loop_now)
+        sample = getattr(self._emulated, "sample", None)
+        if sample is not None:
+            sample(loop_now)
+
     def _check_safety(self, loop_now: float) -> None:
         if self._halted:
             return  # stopped for good; the ESC session repeats x while a motor still spins
@@ -419,13 +521,23 @@ class RospoRig:
         if not (self.motors_active or self._start_task is not None):
             return None  # a silent servo board or a lost platform only matter while motors run
         if servo is not None and not servo.link_ok:
-            return "servo link silent (no feedback)"
+            limit = self.config.safety.servo_timeout_s
+            return (f"servo link silent (no feedback) for {servo.feedback_age(loop_now):.2f} s "
+                    f"(> {limit:g} s): {self._who_missed('servo board', limit, loop_now)}")
         age = self.platform_age_s(loop_now)
         limit = self.config.safety.mocap_timeout_s
         if not math.isfinite(age):
             return "mocap: platform never tracked"
         if age > limit:
-            return f"mocap: platform untracked for {age:.2f} s (> {limit:g} s)"
+            untracked = f"mocap: platform untracked for {age:.2f} s (> {limit:g} s)"
+            frames_age = loop_now - self._frame_seen
+            if frames_age <= 0.5 * limit:
+                # frames flow: Motive itself says the platform is not tracked (occlusion, out
+                # of the volume), nobody was late
+                return (f"{untracked}: Motive's frames say it is not tracked (last frame "
+                        f"{1e3 * frames_age:.0f} ms ago)")
+            return (f"{untracked}, no frame for {frames_age:.2f} s: "
+                    f"{self._who_missed('Motive', limit, loop_now)}")
         return None
 
     def _excitation(self, t: float, truth: Mapping[str, object] | None
@@ -494,9 +606,12 @@ class RospoRig:
                 return  # motors start once the servo board's feedback flows, as mocap does
             self._start_task = asyncio.get_running_loop().create_task(self._start_motors())
         if esc.phase in (ep.Phase.STARTING, ep.Phase.RUNNING):
-            oldest = min(self._command_t[a] for a in self.agents)
+            agent = min(self.agents, key=self._command_t.__getitem__)
+            oldest = self._command_t[agent]
             # the session's set-point age is the oldest agent's command age: a silent agent
-            # makes the whole rig ramp down command_timeout_s after its last command
+            # makes the whole rig ramp down command_timeout_s after its last command (kept: a
+            # command timeout names it, as it was when the ramp down froze the set-points)
+            self._setpoint_source = (agent, oldest)
             esc.session.set_speeds(speeds, oldest)
 
     def _inverse(self, yaw: float) -> tuple[list[float], list[float]]:

@@ -47,6 +47,10 @@ class ServoDriver:
     def link_ok(self) -> bool:
         return self.session.link_ok
 
+    def feedback_age(self, now: float) -> float:
+        """Seconds since the board's last feedback, at loop time ``now`` (inf before any)."""
+        return self.session.feedback_age(now)
+
     async def open(self) -> sp.BoardIdentity:
         """Open the port, identify the board and configure it. Raises ServoLinkError."""
         loop = asyncio.get_running_loop()

@@ -461,6 +461,10 @@ class ServoSession:
         events, self._events = self._events, []
         return events
 
+    def feedback_age(self, now: float) -> float:
+        """Seconds since the last feedback (or the end of configuring) at ``now``; inf before."""
+        return now - self._last_feedback_t
+
     def connect(self, now: float) -> None:
         self.phase = ServoPhase.IDENTIFYING
         self.error = None
