@@ -32,6 +32,7 @@ CASES = [
 ]
 TARGETS = {"noise-free": NOISE_FREE_TARGETS, "noisy": NOISY_TARGETS}
 P99_BOUND_MS = {"line4-busy1": 20.0, "ring16": 50.0}
+TOP_BIN_MS = 50.0  # the latency histogram's last bin: a p99 there means "50 ms or more"
 
 
 def run_case(name: str, topology: str, duration: float, busy: int, record: bool,
@@ -88,7 +89,8 @@ def report(name: str, s: dict, targets_name: str) -> None:
     print("  " + "; ".join(cells))
     bound = P99_BOUND_MS.get(name)
     print(f"  latency p99 (worst agent) {p99:.1f} ms"
-          + (f" (bound {bound:g} ms: {'ok' if p99 <= bound else 'MISSED'})" if bound else "")
+          + (f" (bound {bound:g} ms: {'ok' if p99 < min(bound, TOP_BIN_MS) else 'MISSED'})"
+             if bound else "")
           + f"; agents late up to {late:.1f} % of ticks; rig late {rig_late:.1f} %")
     print(f"  CPU, cores: supervisor {s.get('supervisor_cpu_s', 0.0) / seconds:.2f}, "
           f"rig {(rig.get('cpu_s') or 0.0) / seconds:.2f}, agents "

@@ -57,6 +57,19 @@ class LineReader:
         return line.decode()
 
 
+def stop_cleanly(proc: subprocess.Popen[bytes], reader: LineReader, sig: int) -> bytes:
+    """Signal the command; it must say it stopped (killed otherwise). Returns its stderr."""
+    try:
+        if proc.poll() is None:
+            proc.send_signal(sig)
+            assert reader.line() == "emulated rig stopped"
+        return proc.communicate(timeout=30)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def identify_flight_ctrl(path: str, baud: int) -> bytes:
     """Send tk3 '?' on the pty and return the first frame payload that comes back."""
     with serial.Serial(path, baud, timeout=0.2) as port:
@@ -112,13 +125,8 @@ def test_the_command_prints_its_endpoints_serves_them_and_stops_cleanly(tmp_path
         assert os.path.exists(servo_path)
         info = server_info(host, int(port))
         assert info.natnet_version == (3, 1, 0, 0) and info.clock_frequency_hz == 10_000_000
-        proc.send_signal(signal.SIGINT)
-        assert reader.line() == "emulated rig stopped"
-        _, err = proc.communicate(timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        err = stop_cleanly(proc, reader, signal.SIGINT)
     assert proc.returncode == 0, err
     assert b"Traceback" not in err
 
@@ -141,13 +149,8 @@ def test_the_command_gives_its_devices_a_priority_and_says_which(tmp_path: Path)
             nices = {os.getpriority(os.PRIO_PROCESS, int(tid))
                      for tid in os.listdir(f"/proc/{proc.pid}/task")}
             assert nices == {-10}  # the device threads, the physics and the truth sender
-        proc.send_signal(signal.SIGTERM)
-        assert reader.line() == "emulated rig stopped"
-        _, err = proc.communicate(timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        err = stop_cleanly(proc, reader, signal.SIGTERM)
     assert proc.returncode == 0 and b"Traceback" not in err
     bad = subprocess.run(
         [sys.executable, "-m", "hardware.rospo.emulated_rig", "--config", str(EMULATED_TOML),
