@@ -18,11 +18,7 @@ import pytest
 
 from hardware.realtime import device_priority, enter_realtime, leave_realtime
 from hardware.rospo.config import load_rig_config
-from hardware.rospo.emulated_process import (
-    EmulatedRigProcess,
-    device_priority_for,
-    start_emulated_process,
-)
+from hardware.rospo.emulated_process import EmulatedRigProcess, start_emulated_process
 from hardware.rospo.rig import RospoRig
 from hardware.rospo.truth_link import TruthDatagramError, decode_truth, encode_truth
 from hardware.sim.load import Truth
@@ -216,15 +212,11 @@ def child_policies(pid: int) -> dict[int, tuple[int, int]]:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO is Linux's")
-async def test_the_backend_and_its_emulated_devices_run_real_time() -> None:
-    """The hardware process at the configured priority, the emulated devices' process one below
-    it (separate hardware never waits for the host's CPU, nor takes it from the host's
-    real-time loop); the child was started before the backend went real-time, and set its
-    own threads."""
+async def test_the_backend_runs_real_time_with_its_emulator_child_not() -> None:
+    """The hardware process at the configured priority; the emulated devices' process, started
+    before it went real-time, at normal priority (emulated_process says why)."""
     cfg = load_rig_config(EMULATED_TOML)
-    priority = cfg.esc.realtime_priority
-    assert priority > 1  # what `agents up --rig rospo` uses
-    assert device_priority_for(cfg) == priority - 1
+    assert cfg.esc.realtime_priority > 0  # what `agents up --rig rospo` uses
     permitted = sched_fifo_permitted()
     rig = RospoRig(cfg, AGENTS, arm=False)
     async with rig:
@@ -233,16 +225,13 @@ async def test_the_backend_and_its_emulated_devices_run_real_time() -> None:
         threads = policies()
         child = child_policies(emulated.pid)
         if permitted:
-            assert rig.realtime == f"SCHED_FIFO {priority}"
+            assert rig.realtime == f"SCHED_FIFO {cfg.esc.realtime_priority}"
             # the ESC driver's metronome thread was created afterwards: it inherited it
             assert set(threads.values()) == {os.SCHED_FIFO} and len(threads) >= 2
-            assert emulated.scheduling == f"SCHED_FIFO {priority - 1}"
-            # every device thread: the two ptys, Motive and the physics, the truth sender
-            assert set(child.values()) == {(os.SCHED_FIFO, priority - 1)} and len(child) >= 3
         else:
             assert rig.realtime is not None and rig.realtime.startswith("normal")
-            assert emulated.scheduling is not None
-            assert not emulated.scheduling.startswith("SCHED_FIFO")
+        assert {policy for policy, _ in child.values()} == {os.SCHED_OTHER}
+        assert emulated.scheduling is None  # no --priority asked for
     assert set(policies().values()) == {os.SCHED_OTHER}  # given back on close
 
 

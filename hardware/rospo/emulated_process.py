@@ -6,9 +6,11 @@ the backend starts ``python -m hardware.rospo.emulated_rig`` as a child, waits u
 its resolved endpoints, and receives the platform's exact state from it as truth datagrams on
 loopback UDP (`hardware.rospo.truth_link`). The child stops with us: SIGTERM on close, and it
 watches for its parent's death (``--exit-with-parent``), so a killed hardware process leaves no
-emulator behind. It runs at one below the hardware process's ``[esc] realtime_priority``
-(``--priority``: ``SCHED_FIFO``, else nice -10, where permitted), as separate hardware never
-waits for the host's CPU (nor takes it from the host's own real-time loop).
+emulator behind. It runs at normal priority: raising it (``python -m
+hardware.rospo.emulated_rig --priority N``: ``SCHED_FIFO`` one below the hardware process)
+removed the early stops for lack of mocap frames beside a busy loop, but on a quiet 2-core
+machine it took the agents' CPU (15–28 % of their ticks late instead of 1–4 %) and made more of
+the 1 kHz ESC periods late (10–12 % in two runs of three), so it is not the default.
 
 At a safety stop the backend asks :meth:`EmulatedRigProcess.health` whether the child was alive,
 when it was last heard from and how long its threads waited for a CPU, to say which side missed
@@ -73,14 +75,9 @@ class EmulatedRigProcess:
         requested, resolved = folder / "requested.toml", folder / "resolved.toml"
         requested.write_text(rig_config_to_toml(self.requested), encoding="utf-8")
         port = self._sock.getsockname()[1]
-        # The devices get real-time scheduling one step below the hardware process's: ahead of
-        # the agents, the router and any busy loop, as separate hardware never waits for the
-        # host's CPU — yet behind the host's own real-time loop on a shared core, as separate
-        # hardware never takes the host's CPU (at an equal priority, measured: 12 % of the
-        # 1 kHz ESC periods late instead of 0.2-1 %). Without real time, a lower nice value.
         argv = [sys.executable, "-m", "hardware.rospo.emulated_rig", "--config", str(requested),
                 "--write-config", str(resolved), "--truth-to", f"127.0.0.1:{port}",
-                "--exit-with-parent", "--priority", str(device_priority_for(self.requested))]
+                "--exit-with-parent"]
         self._proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=None)
         log.info("emulated rig process started (pid %d)", self._proc.pid)
@@ -190,13 +187,6 @@ class EmulatedRigProcess:
     @property
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
-
-
-def device_priority_for(config: RigConfig) -> int:
-    """The emulated devices' ``SCHED_FIFO`` priority for a rig file: one below ``[esc]
-    realtime_priority`` (0, i.e. only a lower nice value, when that is 0 or 1)."""
-    priority = config.esc.realtime_priority
-    return priority - 1 if priority > 1 else 0
 
 
 def start_emulated_process(config: RigConfig) -> EmulatedRigProcess:

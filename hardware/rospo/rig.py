@@ -58,7 +58,7 @@ Safety (docs/design.md; every stop is kept with its rig time in :attr:`RospoRig.
   whether it was scheduled, stopped or gone — or our own loop, from its lateness and its CPU
   waits. Our side is kept from starving the checks: a tick that the hardware process runs
   behind its schedule (catching up back to back) first lets the loop read what the devices
-  sent, and the emulated devices run at real-time priority (``emulated_process``).
+  sent.
 """
 
 from __future__ import annotations
