@@ -282,13 +282,23 @@ def test_ideal_closed_loop_applies_the_commands_exactly():
 
 
 def test_rospo_closed_loop_forces_settle_on_the_commands():
+    """The turrets' measured forces have the commands' net force and torque about the contacts'
+    centroid (each turret's own may differ by the allocation's internal squeeze, which keeps it
+    clear of its rotor's idle: hardware/allocation.py), with no turret limited."""
     rig = SimRig(AGENTS, "rospo", rate_hz=500)
     commands = {a: (0.8, 0.4) for a in AGENTS}
     for k in range(500):
         tick = rig.advance(k, k / 500, commands)
-    for a in AGENTS:
-        f = tick.meas[a].f
-        assert f == pytest.approx((0.8, 0.4), abs=0.03)
+    forces = [tick.meas[a].f for a in AGENTS]
+    contacts = tick.truth["contacts"]
+    gx = sum(c[0] for c in contacts) / len(contacts)
+    gy = sum(c[1] for c in contacts) / len(contacts)
+
+    def wrench(fs):
+        return (sum(f[0] for f in fs), sum(f[1] for f in fs),
+                sum((c[0] - gx) * f[1] - (c[1] - gy) * f[0] for c, f in zip(contacts, fs)))
+
+    assert wrench(forces) == pytest.approx(wrench([commands[a] for a in AGENTS]), abs=0.06)
     assert tick.status["limited"] == [None] * 4
 
 
