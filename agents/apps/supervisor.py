@@ -472,6 +472,12 @@ class Supervisor:
             errors = {a: self.state.errors_finite(a) for a in final}
             err_console.print(estimates_table(final, None, 0, "final estimates", errors))
         lines = [f"stopped: {self.stop_reason}"]
+        rig = self.state.status
+        reason = rig.get("reason") if rig.get("state") == "stopped" else None
+        if reason and str(reason) not in (self.stop_reason or ""):
+            # The hardware process's exit is seen before its last status (which says why, and
+            # who missed a deadline): say that too, not only "exit status 1".
+            lines.append(f"rig: {reason}")
         if self.state.desired:
             lines.append(tracking_line(self.state))
         if self.failed:
