@@ -231,7 +231,6 @@ async def test_the_backend_runs_real_time_with_its_emulator_child_not() -> None:
         else:
             assert rig.realtime is not None and rig.realtime.startswith("normal")
         assert {policy for policy, _ in child.values()} == {os.SCHED_OTHER}
-        assert emulated.scheduling is None  # no --priority asked for
     assert set(policies().values()) == {os.SCHED_OTHER}  # given back on close
 
 

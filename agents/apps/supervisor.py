@@ -513,6 +513,8 @@ class RunFeed:
         self._truth = PolledSubscription(session, keys.truth_key(ns))
         self._estimates = PolledSubscription(session, keys.estimate_wildcard(ns))
         self._desired = PolledSubscription(session, keys.desired_wildcard(ns))
+        self._take_desired = self._decoded("desired", self._on_desired)
+        self._take_estimate = self._decoded("estimate", self._on_estimate)
         self._subs: list[Subscription] = [
             subscribe_to_queue(session, keys.status_key(ns), loop,
                                self._decoded("status", lambda r, m: state.on_status(m))),
@@ -540,10 +542,9 @@ class RunFeed:
         estimates: list[Received] = []
         self._estimates.poll(estimates.append)
         self._truth.poll(self._truth_batch)
-        self._desired.poll(self._decoded("desired", self._on_desired))
-        on_estimate = self._decoded("estimate", self._on_estimate)
+        self._desired.poll(self._take_desired)
         for r in estimates:
-            on_estimate(r)
+            self._take_estimate(r)
 
     def _truth_batch(self, r: Received) -> None:
         msgs = codec.decode_batch_or_count("truth", r.payload, self.rejects, r.key)

@@ -66,7 +66,6 @@ class EmulatedRigProcess:
         self._sock.setblocking(False)
         self._proc: subprocess.Popen[bytes] | None = None
         self._closed = False
-        self.scheduling: str | None = None  # what the child's --priority got ("SCHED_FIFO 20")
         self._cpu: CpuWaitProbe | None = None
 
     def start(self) -> EmulatedRigProcess:
@@ -109,8 +108,6 @@ class EmulatedRigProcess:
             buffer += chunk
         for line in buffer.decode(errors="replace").splitlines():
             log.info("emulated rig: %s", line)
-            if line.startswith("scheduling: "):
-                self.scheduling = line.removeprefix("scheduling: ")
 
     def truth_at(self, when: float) -> Truth | None:
         """The platform's exact state at ``time.monotonic()`` instant ``when``, from the newest
