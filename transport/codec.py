@@ -1,10 +1,11 @@
 """msgpack codec of the rospo-agents messages, validated at the boundary (docs/design.md, "Zenoh").
 
 Sans-I/O: bytes in, dict out (and back). Every message kind has one schema, written as data in
-:data:`SCHEMAS` (field name -> :class:`Field`). From that data this module derives, once at
-import, a validator function per kind (generated Python source, so that a decode costs one
-``msgpack.unpackb`` plus straight-line checks, not a loop of per-field calls) and the JSON
-schemas the MCAP recorder stores (:func:`json_schema`).
+:data:`SCHEMAS` (field name -> :class:`Field`). From that data come a validator function per
+kind, generated ahead of time into :mod:`transport.validators` by ``python -m transport.codec_gen``
+(straight-line checks that mypyc compiles with the rest of the receive path, so that a decode costs
+one ``msgpack.unpackb`` plus a few instructions per field, not a loop over field specs), and the
+JSON schemas the MCAP recorder stores (:func:`json_schema`).
 
 Rules shared by all kinds (unless a schema says otherwise):
 
@@ -16,11 +17,12 @@ Rules shared by all kinds (unless a schema says otherwise):
 - keys the schema does not know are kept untouched (forward compatibility);
 - optional fields with a default are filled in on decode (``meas.tau`` = 0.0).
 
-Batches (version 2, for ``meas``, ``share`` and ``truth``: :data:`BATCH_KINDS`): ``{"v": 2, "batch":
-[m1, m2, ...]}`` carries up to :data:`MAX_BATCH` version-1 messages of the kind, oldest first, so
-that a sender can put several ticks in one sample (a wake-up, a decode and a publish per batch,
-not per tick). :func:`decode_batch` reads both versions; a batch with one bad item is refused
-whole. Recordings store the items one by one, so their readers only ever see version 1.
+Batches (version 2, for ``meas``, ``share``, ``truth`` and ``estimate``: :data:`BATCH_KINDS`):
+``{"v": 2, "batch": [m1, m2, ...]}`` carries up to :data:`MAX_BATCH` version-1 messages of the
+kind, oldest first, so that a sender can put several ticks in one sample (a wake-up, a decode and
+a publish per batch, not per tick). :func:`decode_batch` reads both versions; a batch with one bad
+item is refused whole. Recordings store the items one by one, so their readers only ever see
+version 1.
 
 Anything else raises :class:`MessageError` whose ``reason`` is a short, bounded string such as
 ``"missing field 'f'"``, suitable as a counter key (:class:`RejectCounter`).
@@ -29,21 +31,24 @@ Anything else raises :class:`MessageError` whose ``reason`` is a short, bounded 
 from __future__ import annotations
 
 import logging
-import math
+import threading
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Final
 
 import msgpack
 
+from transport import validators
+
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
-BATCH_VERSION = 2
-BATCH_KINDS = frozenset({"meas", "share", "truth"})
-MAX_BATCH = 64
-MAX_PAYLOAD_BYTES = 64 * 1024
+# Final: compiled, the hot paths read these as constants, not as module-dict lookups.
+SCHEMA_VERSION: Final = 1
+BATCH_VERSION: Final = 2
+BATCH_KINDS = frozenset({"meas", "share", "truth", "estimate"})
+MAX_BATCH: Final = 64
+MAX_PAYLOAD_BYTES: Final = 64 * 1024
 # Nesting bound of free-form payload parts (fault specs): deep enough for any real spec,
 # shallow enough that a hostile payload cannot exhaust the Python stack.
 MAX_NESTING = 16
@@ -223,241 +228,35 @@ SCHEMAS: dict[str, dict[str, Field]] = {
 KINDS = frozenset(SCHEMAS)
 
 
-# --- checks used by the generated validators -----------------------------------------------------
-# The generated code tests the exact classes msgpack produces first (cheap identity tests) and
-# falls back to these for subclasses a local encoder may hand us (numpy.float64, IntEnum).
+# Kind -> its validator, generated from SCHEMAS by transport/codec_gen.py. It returns the reason
+# a message is refused rather than raising MessageError, which it may not import (this module
+# imports it), and the callers here raise it inline: a helper would be a call more per decode.
+_VALIDATORS: Final = validators.VALIDATORS
+
+_unpackb: Final = msgpack.unpackb
+# Packers per thread: msgpack.packb builds one per call, which costs as much as packing a small
+# message, and one Packer's buffer must not be shared by threads packing at the same time (the
+# codec runs on several threads of a process, e.g. the supervisor's main loop and its recorder).
+_local: Final = threading.local()
 
 
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+def _pack(obj: object) -> bytes:
+    """``msgpack.packb(obj, use_bin_type=True)``: the same bytes, or the same exception.
 
-
-def _is_num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _num(x: Any) -> bool:
-    cls = x.__class__
-    if cls is float:
-        return x - x == 0.0  # false for NaN and +-inf
-    return cls is int or _is_num(x)
-
-
-def _is_vec2(x: Any) -> bool:
-    if isinstance(x, (list, tuple)) and len(x) == 2:
-        a, b = x
-        return _num(a) and _num(b)
-    return False
-
-
-def _is_vec2_list(x: Any) -> bool:
-    cls = x.__class__
-    if cls is not list and cls is not tuple:
-        return False
-    for item in x:
-        if item.__class__ is list and len(item) == 2:
-            a, b = item
-            if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
-                continue
-        if not _is_vec2(item):
-            return False
-    return True
-
-
-def _is_float_list(x: Any) -> bool:
-    cls = x.__class__
-    if cls is not list and cls is not tuple:
-        return False
-    for item in x:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
-        if not ((item.__class__ is float and item - item == 0.0) or _num(item)):
-            return False
-    return True
-
-
-def _is_agent_id(key: Any) -> bool:
-    # Same spelling rule as transport.keys: decimal, no sign, no leading zero.
-    return key.__class__ is str and key.isascii() and key.isdigit() and key[0] != "0"
-
-
-def _is_id_map_vec2(x: Any) -> bool:
-    if x.__class__ is not dict:
-        return False
-    for key, value in x.items():
-        if not _is_agent_id(key):
-            return False
-        if value is None:
-            continue
-        if value.__class__ is list and len(value) == 2:
-            a, b = value
-            if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
-                continue
-        if not _is_vec2(value):
-            return False
-    return True
-
-
-def _is_id_map_float(x: Any) -> bool:
-    if x.__class__ is not dict:
-        return False
-    for key, value in x.items():
-        if not _is_agent_id(key):
-            return False
-        if value is None or (value.__class__ is float and value - value == 0.0):
-            continue
-        if not _num(value):
-            return False
-    return True
-
-
-def _is_aux_map(x: Any) -> bool:
-    if x.__class__ is not dict:
-        return False
-    for key, value in x.items():
-        if key.__class__ is not str or not (_num(value) or _is_float_list(value)):
-            return False
-    return True
-
-
-def _is_record(x: Any) -> bool:
-    if x.__class__ is not list or len(x) != 6:
-        return False
-    origin, block, epoch, ready, sums, edges = x
-    return (_is_int(origin) and origin >= 1 and _is_int(block) and block >= 0
-            and _is_int(epoch) and 0 <= epoch <= block and ready.__class__ is bool
-            and _is_float_list(sums) and len(sums) > 0 and len(sums) % 3 == 0
-            and _is_id_map_vec2(edges))
-
-
-def _is_records(x: Any) -> bool:
-    return x.__class__ is list and all(_is_record(item) for item in x)
-
-
-def _is_nested_value(x: Any, depth: int) -> bool:
-    cls = x.__class__
-    if cls is str or cls is bool or _num(x):
-        return True
-    if depth >= MAX_NESTING:
-        return False
-    if cls is list or cls is tuple:
-        return all(_is_nested_value(item, depth + 1) for item in x)
-    if cls is dict:
-        return all(
-            key.__class__ is str and _is_nested_value(value, depth + 1)
-            for key, value in x.items()
-        )
-    return False
-
-
-def _is_nested(x: Any) -> bool:
-    return x.__class__ is dict and _is_nested_value(x, 0)
-
-
-# Expression over the local name `x` for each type; simple scalars are inlined.
-_CHECK_EXPR: dict[str, str] = {
-    "version": "x.__class__ is int and x == 1",
-    "int": "(x.__class__ is int or _is_int(x))",
-    "tick": "(x.__class__ is int or _is_int(x)) and x >= 0",
-    "pos_int": "(x.__class__ is int or _is_int(x)) and x >= 1",
-    "float": "((x.__class__ is float and x - x == 0.0) or x.__class__ is int or _is_num(x))",
-    "str": "x.__class__ is str",
-    "bool": "x.__class__ is bool",
-    # Fast path for what msgpack produces (a list of two floats); _is_vec2 for the rest.
-    "vec2": (
-        "(x.__class__ is list and len(x) == 2 and (a := x[0]).__class__ is float"
-        " and (b := x[1]).__class__ is float and a - a == 0.0 and b - b == 0.0)"
-        " or _is_vec2(x)"
-    ),
-    "vec2_list": "_is_vec2_list(x)",
-    "float_list": "_is_float_list(x)",
-    "id_map_vec2": "_is_id_map_vec2(x)",
-    "id_map_float": "_is_id_map_float(x)",
-    "aux_map": "_is_aux_map(x)",
-    "records": "_is_records(x)",
-    "nested": "_is_nested(x)",
-}
-assert set(_CHECK_EXPR) == set(TYPES)
-
-_GENERATED_GLOBALS: dict[str, Any] = {
-    "_E": MessageError,
-    "_ABSENT": _ABSENT,
-    "_is_int": _is_int,
-    "_is_num": _is_num,
-    "_is_vec2": _is_vec2,
-    "_is_vec2_list": _is_vec2_list,
-    "_is_float_list": _is_float_list,
-    "_is_id_map_vec2": _is_id_map_vec2,
-    "_is_id_map_float": _is_id_map_float,
-    "_is_aux_map": _is_aux_map,
-    "_is_records": _is_records,
-    "_is_nested": _is_nested,
-}
-
-
-def _type_reason(name: str, spec: Field) -> str:
-    if spec.type == "version":
-        return "unsupported version"
-    what = TYPES[spec.type]
-    return f"field {name!r}: expected {what}{' or null' if spec.nullable else ''}"
-
-
-def _validator_source(kind: str, schema: Mapping[str, Field]) -> tuple[str, dict[str, Any]]:
-    """Python source of ``validate_<kind>(m, fill)`` (raises MessageError or returns None) and
-    the defaults it fills in, to be bound as ``_DEFAULTS_<kind>``."""
-    lines = [
-        f"def validate_{kind}(m, fill):",
-        "    if m.__class__ is not dict:",
-        "        raise _E('not a map')",
-    ]
-    defaults: dict[str, Any] = {}
-    for name, spec in schema.items():
-        check = _CHECK_EXPR[spec.type]
-        if spec.nullable:
-            check = f"x is None or ({check})"
-        type_reason = _type_reason(name, spec)
-        if spec.required:
-            lines += [
-                "    try:",
-                f"        x = m[{name!r}]",
-                "    except KeyError:",
-                f"        raise _E({f'missing field {name!r}'!r}) from None",
-                f"    if not ({check}):",
-                f"        raise _E({type_reason!r})",
-            ]
-        else:
-            lines += [
-                f"    x = m.get({name!r}, _ABSENT)",
-                "    if x is _ABSENT:",
-            ]
-            if spec.default is _ABSENT:
-                lines.append("        pass")
-            else:
-                defaults[name] = spec.default
-                lines += [
-                    "        if fill:",
-                    f"            m[{name!r}] = _DEFAULTS_{kind}[{name!r}]",
-                ]
-            lines += [
-                f"    elif not ({check}):",
-                f"        raise _E({type_reason!r})",
-            ]
-    return "\n".join(lines) + "\n", defaults
-
-
-def _compile_validators() -> dict[str, Any]:
-    validators = {}
-    for kind, schema in SCHEMAS.items():
-        source, defaults = _validator_source(kind, schema)
-        _GENERATED_GLOBALS[f"_DEFAULTS_{kind}"] = defaults
-        code = compile(source, f"<rospo codec validator {kind}>", "exec")
-        exec(code, _GENERATED_GLOBALS)
-        validators[kind] = _GENERATED_GLOBALS[f"validate_{kind}"]
-    return validators
-
-
-_VALIDATORS = _compile_validators()
-
-_unpackb = msgpack.unpackb
-_packb = msgpack.packb
+    First with ``strict_types``, which packs exact builtins only, skipping the subclass tests a
+    Packer otherwise makes for every object (a quarter of its time), and writes the same bytes for
+    them. A tuple, a numpy.float64 or an IntEnum makes it refuse: the usual Packer then packs the
+    message, or refuses it with packb's own error."""
+    try:
+        strict, lenient = _local.packers
+    except AttributeError:
+        strict, lenient = _local.packers = (
+            msgpack.Packer(use_bin_type=True, strict_types=True).pack,
+            msgpack.Packer(use_bin_type=True).pack)
+    try:
+        return strict(obj)
+    except (TypeError, ValueError, OverflowError):
+        return lenient(obj)
 
 
 # --- API -----------------------------------------------------------------------------------------
@@ -469,7 +268,9 @@ def validate(kind: str, msg: Any) -> None:
         validator = _VALIDATORS[kind]
     except KeyError:
         raise MessageError(f"unknown kind {kind!r}") from None
-    validator(msg, False)
+    reason = validator(msg, False)
+    if reason is not None:
+        raise MessageError(reason)
 
 
 def encode(kind: str, msg: Mapping[str, Any], *, validate_first: bool = True) -> bytes:
@@ -480,7 +281,7 @@ def encode(kind: str, msg: Mapping[str, Any], *, validate_first: bool = True) ->
     the sender, caught before they reach the network. ``validate_first=False`` skips the schema
     check for a hot path whose messages are built by our own code (receivers still validate).
     """
-    if not isinstance(msg, Mapping):
+    if type(msg) is not dict and not isinstance(msg, Mapping):  # an ABC check costs 0.1 us
         raise MessageError("not a map")
     if "v" not in msg:
         msg = {"v": SCHEMA_VERSION, **msg}
@@ -489,7 +290,7 @@ def encode(kind: str, msg: Mapping[str, Any], *, validate_first: bool = True) ->
     if validate_first:
         validate(kind, msg)
     try:
-        payload = _packb(msg, use_bin_type=True)
+        payload = _pack(msg)
     except (TypeError, ValueError, OverflowError) as exc:
         raise MessageError(f"cannot pack: {exc}") from None
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -508,7 +309,9 @@ def decode(kind: str, payload: bytes | bytearray | memoryview) -> dict[str, Any]
     except KeyError:
         raise MessageError(f"unknown kind {kind!r}") from None
     msg = _unpack(payload)
-    validator(msg, True)
+    reason = validator(msg, True)
+    if reason is not None:
+        raise MessageError(reason)
     return msg
 
 
@@ -532,14 +335,18 @@ def decode_batch(kind: str, payload: bytes | bytearray | memoryview) -> list[dic
         return [decode(kind, payload)]
     validator = _VALIDATORS[kind]
     msg = _unpack(payload)
-    if msg.__class__ is dict and msg.get("v") == BATCH_VERSION:
+    if type(msg) is dict and msg.get("v") == BATCH_VERSION:
         items = msg.get("batch")
-        if items.__class__ is not list or not 1 <= len(items) <= MAX_BATCH:
+        if type(items) is not list or not 1 <= len(items) <= MAX_BATCH:
             raise MessageError(f"field 'batch': expected a list of 1 to {MAX_BATCH} messages")
         for item in items:
-            validator(item, True)
+            reason = validator(item, True)
+            if reason is not None:
+                raise MessageError(reason)
         return items
-    validator(msg, True)
+    reason = validator(msg, True)
+    if reason is not None:
+        raise MessageError(reason)
     return [msg]
 
 
@@ -567,7 +374,7 @@ def encode_batch(kind: str, msgs: list[dict[str, Any]], *,
 
 def _pack_batch(kind: str, items: list[dict[str, Any]]) -> list[bytes]:
     try:
-        payload = _packb({"v": BATCH_VERSION, "batch": items}, use_bin_type=True)
+        payload = _pack({"v": BATCH_VERSION, "batch": items})
     except (TypeError, ValueError, OverflowError) as exc:
         raise MessageError(f"cannot pack: {exc}") from None
     if len(payload) <= MAX_PAYLOAD_BYTES:
