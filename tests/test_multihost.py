@@ -110,10 +110,11 @@ def observe(endpoint: str, namespace: str, agents: list[int], config_file: str |
             while (sample := est_sub.try_recv()) is not None:
                 busy = True
                 key = str(sample.key_expr)
-                msg = codec.decode_or_count("estimate", sample.payload.to_bytes(), rejects, key)
                 _, agent = keys.parse_key(namespace, key)
-                if msg is not None and agent is not None:
-                    state.on_estimate(agent, msg)
+                for msg in codec.decode_batch_or_count("estimate", sample.payload.to_bytes(),
+                                                       rejects, key):
+                    if agent is not None:
+                        state.on_estimate(agent, msg)
             while (sample := ctl_sub.try_recv()) is not None:
                 ctl.append(f"{sample.key_expr} {sample.payload.to_bytes()[:40]!r}")
             if time.monotonic() >= next_print:

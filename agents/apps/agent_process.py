@@ -3,7 +3,8 @@
 It subscribes only to its own measurement key and its neighbours' share keys (neighbour-only
 communication is enforced here: Zenoh's gossip makes the transport a full mesh), steps once per
 measurement, and publishes its share (every tick) and its estimate (every `estimate_every`-th
-tick: 100 Hz by default, what a table, a plot or a recording needs; every tick with 1). Each
+tick: 100 Hz by default, what a table, a plot or a recording needs; every tick with 1), the
+ticks of one wake-up together in one sample each. Each
 neighbour's messages pass through the fault model of link j→i at arrival (docs/design.md: faults
 apply at the receiver), judged on rig time so that scheduled partitions happen at the same tick
 as offline.
@@ -75,7 +76,9 @@ class AgentOptions:
 class AgentNode:
     """One agent's Zenoh inputs and outputs around its runtime; all on the consumer thread."""
 
-    WATCHDOG_S = 0.01
+    # The silence watchdog runs on every measurement sample (it only judges neighbours while
+    # the rig ticks); this timer only covers an idle loop, so it costs no wake-ups per tick.
+    WATCHDOG_S = 0.05
 
     def __init__(self, opts: AgentOptions, session: Any) -> None:
         self.opts = opts
@@ -182,6 +185,7 @@ class AgentNode:
     # -- inputs --------------------------------------------------------------------------------
     def _on_meas(self, r: Received) -> None:
         now = time.monotonic()
+        self.runtime.check_silence(now)
         for msg in decode_batch_or_count("meas", r.payload, self.rejects, r.key):
             self.runtime.measurement(measurement_from_wire(msg), now, msg.get("wall"))
         self._step_ready(now)
@@ -189,9 +193,11 @@ class AgentNode:
     def _on_share(self, j: int, r: Received) -> None:
         rejects = self.neighbour_rejects[j]
         now = time.monotonic()
+        ledger = self.runtime.estimator.ledger
+        known = ledger.latest if ledger is not None else None
         for msg in decode_batch_or_count("share", r.payload, rejects, r.key):
             try:
-                share = share_from_wire(j, msg)
+                share = share_from_wire(j, msg, known)
             except (ValueError, TypeError, KeyError) as exc:
                 rejects.add("bad share", str(exc))
                 continue
@@ -255,15 +261,15 @@ class AgentNode:
         runtime = self.runtime
         held = runtime.next_step(now)
         shares: list[dict[str, Any]] = []
+        estimates: list[dict[str, Any]] = []
         while held is not None:
-            shares.append(self._step(held.meas, held.extra))
+            shares.append(self._step(held.meas, held.extra, estimates))
             held = runtime.next_step(time.monotonic())
         if shares:
-            try:
-                self.share_pub.put_batch(shares)
-            except MessageError as exc:
-                self.rejects.add("unpublishable share", exc.reason)
+            self._publish_batch(self.share_pub, shares)
             self._publish_command()
+        if estimates:
+            self._publish_batch(self.estimate_pub, estimates)
 
     def _publish_command(self) -> None:
         """Closed loop: the command of the newest tick stepped (once per wake: the rig applies
@@ -282,8 +288,10 @@ class AgentNode:
                                              "a_d": [d.a[0], d.a[1]], "omega_dot_d": d.omega_dot,
                                              "mode": command.mode, "w": command.weight})
 
-    def _step(self, meas: Measurement, wall: float | None) -> dict[str, Any]:
-        """One tick: step, publish the estimate when due; returns the share to send."""
+    def _step(self, meas: Measurement, wall: float | None,
+              estimates: list[dict[str, Any]]) -> dict[str, Any]:
+        """One tick: step; returns the share to send, and adds the estimate to `estimates`
+        when it is due (they go out with the wake's shares, one sample for all)."""
         share, est = self.runtime.step(meas)
         wire = share_to_wire(share)
         # Latency: from the rig's publication of the measurement to ours of the share, every
@@ -304,8 +312,14 @@ class AgentNode:
         if health:
             self.last_health = now
             out["health"] = self.health()
-        self._publish(self.estimate_pub, out)
+        estimates.append(out)
         return wire
+
+    def _publish_batch(self, pub: Publisher, msgs: list[dict[str, Any]]) -> None:
+        try:
+            pub.put_batch(msgs)
+        except MessageError as exc:
+            self.rejects.add(f"unpublishable {pub.kind}", exc.reason)
 
     def _publish(self, pub: Publisher, msg: dict[str, Any]) -> None:
         """Publish; a message that does not fit its schema (a bug) is counted, not fatal."""

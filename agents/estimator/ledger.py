@@ -239,7 +239,9 @@ class Ledger:
         values = self._edge_values.setdefault((a, j), {})
         values[block] = e
         if len(values) > _EDGE_BLOCKS:
-            del values[min(values)]
+            # Only a newer record of a adds values (merge), so blocks come in increasing order
+            # and the first key is the oldest: no min() over the table on every record.
+            del values[next(iter(values))]
         other = self._edge_values.get((j, a), {}).get(block)
         if e is None or other is None:
             return

@@ -60,9 +60,14 @@ def record_from_wire(item: list[Any]) -> Record:
                   {int(j): None if e is None else (e[0], e[1]) for j, e in edges.items()})
 
 
-def share_from_wire(sender: int, msg: Mapping[str, Any]) -> Share:
+def share_from_wire(sender: int, msg: Mapping[str, Any],
+                    known: Mapping[int, Record] | None = None) -> Share:
     """The inverse of `share_to_wire`. The codec has validated the types (numbers are finite,
-    vectors have two), so this only reshapes; it runs twice per tick per neighbour pair."""
+    vectors have two), so this only reshapes; it runs twice per tick per neighbour pair.
+
+    `known`: the receiver's newest record per origin (`Ledger.latest`). A relayed record equal
+    to it (same origin, epoch and block: the origin makes one record per block) is left out, as
+    merging it would change nothing — most of a relay, every relay repeating what is known."""
     stages: list[tuple[float, ...]] = []
     extra: dict[str, tuple[float, ...]] = {}
     xf, xeta = msg.get("xf"), msg.get("xeta")
@@ -97,10 +102,20 @@ def share_from_wire(sender: int, msg: Mapping[str, Any]) -> Share:
     zij = {int(key): None if z is None else (z[0], z[1]) for key, z in msg["zij"].items()}
     z, vel = msg.get("z"), msg["vel"]
     records = msg.get("ledger")
-    ledger = tuple(record_from_wire(item) for item in records) if records else ()
+    ledger: tuple[Record, ...] = ()
+    if records:
+        if known:
+            ledger = tuple(record_from_wire(item) for item in records if not _is_known(item, known))
+        else:
+            ledger = tuple(record_from_wire(item) for item in records)
     return Share(sender, msg["k"], msg["t"], (vel[0], vel[1]), msg["deg"], zij,
                  None if z is None else (z[0], z[1]), tuple(stages), msg.get("omega"),
                  int(msg.get("ready") or 0), extra, flux, zflux, ledger)
+
+
+def _is_known(item: list[Any], known: Mapping[int, Record]) -> bool:
+    have = known.get(item[0])
+    return have is not None and have.block == item[1] and have.epoch == item[2]
 
 
 def _stage(value: Any, name: str, width: int | None) -> tuple[float, ...]:

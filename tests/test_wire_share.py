@@ -1,0 +1,55 @@
+"""A share through the wire: encoded, validated, decoded back to the same Share; a relayed record
+the receiver already has is left out, and that changes nothing in the receiver's ledger."""
+
+from __future__ import annotations
+
+import random
+
+from agents.estimator.ledger import Ledger, Record
+from agents.estimator.messages import Share
+from agents.formats.wire import share_from_wire, share_to_wire
+from transport import codec
+
+
+def _record(origin: int, block: int, rng: random.Random) -> Record:
+    sums = tuple((rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-1, 1)) for _ in range(4))
+    return Record(origin, block, 0, sums, True, {origin + 1: (0.1 * origin, 0.2), origin + 2: None})
+
+
+def _share(records: tuple[Record, ...]) -> Share:
+    return Share(2, 1234, 2.468, (0.01, -0.02), 2, {1: (0.3, 0.1), 3: None}, (0.05, 0.04),
+                 ((1.0, 2.0, 0.5),), 0.4, 4, ledger=records)
+
+
+def _through_wire(share: Share, known: dict[int, Record] | None = None) -> Share:
+    payload = codec.encode("share", share_to_wire(share))
+    return share_from_wire(share.sender, codec.decode("share", payload), known)
+
+
+def test_a_share_survives_the_wire() -> None:
+    rng = random.Random(1)
+    sent = _share(tuple(_record(a, 40 + a, rng) for a in range(1, 5)))
+    got = _through_wire(sent)
+    for name in ("sender", "k", "t", "vel", "deg", "zij", "z", "consensus", "omega", "ready"):
+        assert getattr(got, name) == getattr(sent, name), name
+    assert [(r.origin, r.block, r.epoch, r.sums, r.ready, r.edges) for r in got.ledger] == \
+        [(r.origin, r.block, r.epoch, r.sums, r.ready, r.edges) for r in sent.ledger]
+
+
+def test_known_records_are_left_out_and_the_ledger_ends_the_same() -> None:
+    rng = random.Random(2)
+    full, filtered = Ledger(1, 4), Ledger(1, 4)
+    history = {a: [_record(a, b, rng) for b in range(10, 30)] for a in range(2, 5)}
+    left_out = 0
+    for step in range(60):
+        # Each relay: every origin's record of some recent block, often one already known.
+        relay = tuple(history[a][min(19, step // 3 + rng.randrange(-1, 2))] for a in range(2, 5))
+        share = _share(relay)
+        whole, pruned = _through_wire(share), _through_wire(share, filtered.latest)
+        left_out += len(whole.ledger) - len(pruned.ledger)
+        assert full.merge(whole.ledger) == filtered.merge(pruned.ledger)
+        assert {a: (r.block, r.sums) for a, r in full.latest.items()} == \
+            {a: (r.block, r.sums) for a, r in filtered.latest.items()}
+        assert [(i.first, i.last, i.total) for i in full.intervals()] == \
+            [(i.first, i.last, i.total) for i in filtered.intervals()]
+    assert left_out > 20  # the filter did work: relays repeat what is known
