@@ -6,14 +6,16 @@ The skeleton is line4 with no estimator: a Zenoh router, a rig process that publ
 msgpack measurement per agent per tick at 500 Hz, and four processes that each take their
 measurement and their neighbours' shares and publish one share per tick — what a
 one-message-per-tick design costs before any estimation. Then `agents up --topology line4` for
-each batch size (its summary has every process's CPU). Prints the cores each used (CPU seconds
-over wall seconds, all processes together) and the ratio to the skeleton. The issue's bound:
-line4 at most half of the skeleton.
+each batch size. Both are measured the same way, from /proc, over a steady window of their run
+(start-up and shutdown left out): the cores all their processes used together (CPU seconds over
+wall seconds), and the ratio to the skeleton. The issue's bound: line4 at most half of the
+skeleton.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -116,18 +118,67 @@ def skeleton(duration: float) -> float:
     return used / (duration * 0.8)
 
 
-def agents_up(duration: float, batch: int) -> tuple[float, dict]:
-    """Cores used by every process of `agents up` line4 (from its summary), and the summary."""
+def process_tree(pid: int) -> list[int]:
+    """`pid` and all its descendants (from /proc/<pid>/task/*/children)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            with contextlib.suppress(OSError):
+                todo += [int(c) for c in task.read_text().split()]
+    return out
+
+
+def tree_cpu_s(pids: list[int]) -> dict[int, float]:
+    out = {}
+    for pid in pids:
+        with contextlib.suppress(OSError):
+            out[pid] = cpu_s(pid)
+    return out
+
+
+def agents_up(duration: float, batch: int) -> tuple[dict[str, float], dict]:
+    """Cores used by each process of `agents up` line4 (the router is the supervisor's) over a
+    steady window of its run — start-up and shutdown left out, as for the skeleton — and the
+    run's summary."""
+    warm = 5.0  # imports, router, Zenoh discovery and the rig's first ticks
+    if duration < warm + 6.0:
+        raise SystemExit(f"--duration must be at least {warm + 6.0:.0f} s")
     with tempfile.TemporaryDirectory() as d:
         summary = Path(d) / "run.json"
-        subprocess.run([sys.executable, "-m", "agents", "up", "--topology", "line4",
-                        "--duration", f"{duration}s", "--batch", str(batch), "--summary",
-                        str(summary), "--namespace", f"cpu{batch}", "--listen",
-                        f"tcp/127.0.0.1:{free_tcp_port()}"], check=True, capture_output=True)
+        proc = subprocess.Popen([sys.executable, "-m", "agents", "up", "--topology", "line4",
+                                 "--duration", f"{duration}s", "--batch", str(batch), "--summary",
+                                 str(summary), "--namespace", f"cpu{batch}", "--listen",
+                                 f"tcp/127.0.0.1:{free_tcp_port()}"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(warm)
+        window = duration - warm - 3.0
+        start = tree_cpu_s(process_tree(proc.pid))
+        names = {}
+        for pid in start:
+            with contextlib.suppress(OSError):
+                names[pid] = Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " ")
+        t0 = time.monotonic()
+        time.sleep(window)
+        end = tree_cpu_s(list(start))
+        elapsed = time.monotonic() - t0
+        if proc.wait() != 0 or len(end) < len(start):
+            raise SystemExit(f"agents up --batch {batch} failed or lost a process")
         s = json.loads(summary.read_text())
-    total = s["supervisor_cpu_s"] + s["rig"]["cpu_s"] + sum(
-        a["cpu_s"] for a in s["agents"].values())
-    return total / duration, s  # start-up CPU included: a slight overestimate
+    cores = {_role(p, proc.pid, cmd): (end[p] - start[p]) / elapsed for p, cmd in names.items()}
+    return cores, s
+
+
+def _role(pid: int, supervisor: int, cmdline: str) -> str:
+    if pid == supervisor:
+        return "supervisor"
+    words = cmdline.split()
+    if "hardware" in words:
+        return "rig"
+    if "agent" in words:
+        return f"agent {words[words.index('agent') + 1]}"
+    return " ".join(words[:3])
 
 
 def main() -> None:
@@ -149,16 +200,15 @@ def main() -> None:
           flush=True)
     for batch in (int(b) for b in args.batches.split(",")):
         cores, s = agents_up(args.duration, batch)
+        total = sum(cores.values())
         lat = [a["latency_ms"]["p99"] for a in s["agents"].values()]
         late = [round(100 * a["late_ticks"] / max(1, a.get("ticks") or 1)) for a in
                 s["agents"].values()]
-        print(f"agents up line4 --batch {batch}: {cores:.2f} cores, {cores / skel:.2f} of the "
-              f"skeleton; supervisor {s['supervisor_cpu_s'] / args.duration:.2f}, rig "
-              f"{s['rig']['cpu_s'] / args.duration:.2f}, agents "
-              + " ".join(f"{a['cpu_s'] / args.duration:.2f}" for a in s["agents"].values())
-              + f"; p99 latency {max(v for v in lat if v is not None):.1f} ms; late % {late}",
-              flush=True)
-
+        agents = " ".join(f"{v:.3f}" for k, v in sorted(cores.items()) if k.startswith("agent"))
+        print(f"agents up line4 --batch {batch}: {total:.2f} cores, {total / skel:.2f} of the "
+              f"skeleton; supervisor {cores.get('supervisor', 0.0):.3f}, rig "
+              f"{cores.get('rig', 0.0):.3f}, agents {agents}; p99 latency "
+              f"{max(v for v in lat if v is not None):.1f} ms; late % {late}", flush=True)
 
 if __name__ == "__main__":
     main()
