@@ -232,6 +232,30 @@ def turret_command(force_world: Vec2, yaw_rad: float, model: ThrustModel,
     return TurretCommand(rotor_hz=rotor, servo_rad=servo, force=force, limited=limited)
 
 
+def unlimited_inverse(forces_world: Sequence[Vec2], yaw_rad: float, k_w: float,
+                      servo_now_rad: Sequence[float]) -> tuple[list[float], list[float]]:
+    """Rotor speeds (Hz) and servo angles (rad) of :func:`turret_commands` under
+    :meth:`ThrustModel.unlimited` ``(k_w)``, the very same numbers, for every turret.
+
+    The ideal simulated rig asks for these every tick only to report its actuator state; with no
+    limits to check, the rotation, the thrust inverse and the angle are all there is, and the
+    yaw's sine and cosine serve every turret."""
+    c, s = math.cos(-yaw_rad), math.sin(-yaw_rad)
+    hypot, sqrt, atan2 = math.hypot, math.sqrt, math.atan2
+    rotors: list[float] = []
+    servos: list[float] = []
+    for (fx, fy), s_now in zip(forces_world, servo_now_rad, strict=True):
+        bx, by = c * fx - s * fy, s * fx + c * fy
+        magnitude = hypot(bx, by)
+        if magnitude == 0.0:  # a zero request keeps the servo where it is
+            rotors.append(0.0)
+            servos.append(s_now)
+        else:
+            rotors.append(sqrt(magnitude / k_w))
+            servos.append(_wrap(atan2(by, bx)))
+    return rotors, servos
+
+
 def turret_commands(forces_world: Sequence[Vec2], yaw_rad: float, model: ThrustModel,
                     servo_now_rad: Sequence[float] | None = None) -> list[TurretCommand]:
     """:func:`turret_command` for every turret (same order in and out)."""

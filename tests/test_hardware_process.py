@@ -207,8 +207,10 @@ async def test_closed_loop_commands_set_the_forces(router_endpoint, peer, ns, ch
 
     def commanded() -> bool:
         k = seen["meas", 1][-1]["k"]
-        command.put({"k": k, "t": 0.0, "f": [1.5, -0.5]})
+        # Agent 3's first: a tick can fall between the two, and the checks below start at the
+        # first tick with agent 1's command, where agent 3's must be applied already.
         learning.put({"k": k, "t": 0.0, "f": [9.0, 9.0], "w": 0.0})  # the rig's excitation
+        command.put({"k": k, "t": 0.0, "f": [1.5, -0.5]})
         return any(m["f"] == [1.5, -0.5] for m in seen["meas", 1])
 
     await wait_until(commanded, "the commanded force in agent 1's measurements")

@@ -83,11 +83,12 @@ class ExcitationProfile:
 def allocate_forces(load: RigidLoad, F: Vec2, tau: float) -> list[Vec2]:
     """Contact forces (N, world) with net force F (N) and net moment tau (N·m) about the CoM."""
     truth = load.truth()
-    zc = truth.z_c
-    s = sum(z[0] * z[0] + z[1] * z[1] for z in truth.z)
+    zc, zs = truth.z_c, truth.z
+    s = sum([z[0] * z[0] + z[1] * z[1] for z in zs])
     c = (tau - (-zc[1] * F[0] + zc[0] * F[1])) / s
-    n = len(truth.z)
-    return [(F[0] / n - c * z[1], F[1] / n + c * z[0]) for z in truth.z]
+    n = len(zs)
+    fx, fy = F[0] / n, F[1] / n
+    return [(fx - c * z[1], fy + c * z[0]) for z in zs]
 
 
 class Excitation:

@@ -147,6 +147,8 @@ class RigidLoad:
     state: LoadState = field(default_factory=LoadState)
     external: ExternalWrench | None = None
     t: float = 0.0
+    _last_truth: tuple[LoadParams, Truth] | None = field(
+        default=None, init=False, repr=False, compare=False)
 
     def world_offsets(self, theta: float | None = None) -> list[Vec2]:
         th = self.state.theta if theta is None else theta
@@ -163,54 +165,81 @@ class RigidLoad:
         return [(vx - w * oy, vy + w * ox) for ox, oy in self.world_offsets()]
 
     def truth(self) -> Truth:
-        pts = self.contact_positions()
-        n = len(pts)
-        g = (sum(p[0] for p in pts) / n, sum(p[1] for p in pts) / n)
-        pc = self.state.p_c
-        return Truth(
-            t=self.t, p_c=pc, theta=self.state.theta, v_c=self.state.v_c,
-            omega=self.state.omega, contacts=tuple(pts),
-            contact_velocities=tuple(self.contact_velocities()),
-            z=tuple((p[0] - g[0], p[1] - g[1]) for p in pts),
-            z_c=(g[0] - pc[0], g[1] - pc[1]), m=self.params.mass, J=self.params.inertia)
+        """Ground truth now.
 
-    def _derivative(self, st: LoadState, forces: Sequence[Vec2],
-                    torques: Sequence[float]) -> tuple[Vec2, float, Vec2, float]:
-        fx = sum(f[0] for f in forces)
-        fy = sum(f[1] for f in forces)
-        tau = sum(torques)
-        for (ox, oy), (gx, gy) in zip(self.world_offsets(st.theta), forces):
-            tau += ox * gy - oy * gx  # (R r)⊥ᵀ f
-        if self.external is not None:
-            (ex, ey), et = self.external(st)
-            fx, fy, tau = fx + ex, fy + ey, tau + et
-        m, J = self.params.mass, self.params.inertia
-        return st.v_c, st.omega, (fx / m, fy / m), tau / J
+        The simulated rig asks for the same instant twice per tick (the excitation's force split,
+        then the truth it publishes), so the last one is served again while the parameters, the
+        time and the state's fields are the very objects it was made from. Anything that changes
+        them (a step, a new state, a field assigned in place) puts new objects there: a kept
+        truth is never stale."""
+        st = self.state
+        memo = self._last_truth
+        if memo is not None:
+            params, last = memo
+            if (params is self.params and last.t is self.t and last.p_c is st.p_c
+                    and last.theta is st.theta and last.v_c is st.v_c and last.omega is st.omega):
+                return last
+        c, s = math.cos(st.theta), math.sin(st.theta)
+        offsets = [(c * r[0] - s * r[1], s * r[0] + c * r[1]) for r in self.params.contacts]
+        (px, py), (vx, vy), w = st.p_c, st.v_c, st.omega
+        pts = [(px + ox, py + oy) for ox, oy in offsets]
+        n = len(pts)
+        gx = sum([p[0] for p in pts]) / n
+        gy = sum([p[1] for p in pts]) / n
+        truth = Truth(self.t, st.p_c, st.theta, st.v_c, w, tuple(pts),
+                      tuple([(vx - w * oy, vy + w * ox) for ox, oy in offsets]),
+                      tuple([(x - gx, y - gy) for x, y in pts]), (gx - px, gy - py),
+                      self.params.mass, self.params.inertia)
+        self._last_truth = (self.params, truth)
+        return truth
 
     def step(self, forces: Sequence[Vec2], dt: float, torques: Sequence[float] = ()) -> None:
-        """Advance by dt (s) with contact forces (N, world frame) and torques (N·m) held."""
-        tq = list(torques) or [0.0] * self.params.n
+        """Advance by dt (s) with contact forces (N, world frame) and torques (N·m) held.
 
-        def shifted(st: LoadState, d: tuple[Vec2, float, Vec2, float], h: float) -> LoadState:
-            (dpx, dpy), dth, (dvx, dvy), dw = d
-            return replace(st, p_c=(st.p_c[0] + h * dpx, st.p_c[1] + h * dpy),
-                           theta=st.theta + h * dth,
-                           v_c=(st.v_c[0] + h * dvx, st.v_c[1] + h * dvy),
-                           omega=st.omega + h * dw)
+        Written out on plain floats because the simulated rig runs it every tick in interpreted
+        Python, where a state object per stage cost more than the arithmetic. The arithmetic is
+        the textbook form's, operation for operation (the sums of the held forces and torques
+        once instead of once per stage, being the same each time), so the result is the same
+        bit for bit (tests/test_sim_exact.py)."""
+        params = self.params
+        m, J = params.mass, params.inertia
+        fx = sum([f[0] for f in forces])
+        fy = sum([f[1] for f in forces])
+        applied = sum(list(torques) or [0.0] * params.n)
+        arms = list(zip(params.contacts, forces))
+        external = self.external
+        cos, sin = math.cos, math.sin
+
+        def rates(px: float, py: float, theta: float, vx: float, vy: float,
+                  omega: float) -> tuple[float, float, float]:
+            """v̇_C and ω̇ at a stage's state (its position only matters to ``external``)."""
+            c, s = cos(theta), sin(theta)
+            tau = applied
+            for (rx, ry), (gx, gy) in arms:
+                tau += (c * rx - s * ry) * gy - (s * rx + c * ry) * gx  # (R r)⊥ᵀ f
+            if external is None:
+                return fx / m, fy / m, tau / J
+            (ex, ey), et = external(LoadState((px, py), theta, (vx, vy), omega))
+            return (fx + ex) / m, (fy + ey) / m, (tau + et) / J
 
         s0 = self.state
-        k1 = self._derivative(s0, forces, tq)
-        k2 = self._derivative(shifted(s0, k1, dt / 2), forces, tq)
-        k3 = self._derivative(shifted(s0, k2, dt / 2), forces, tq)
-        k4 = self._derivative(shifted(s0, k3, dt), forces, tq)
-
-        def comb(i: int, c: int | None = None) -> float:
-            vals = [k[i] if c is None else k[i][c] for k in (k1, k2, k3, k4)]
-            return (vals[0] + 2 * vals[1] + 2 * vals[2] + vals[3]) / 6.0
-
+        (p0x, p0y), th0, (v0x, v0y), w0 = s0.p_c, s0.theta, s0.v_c, s0.omega
+        h = dt / 2
+        a1x, a1y, b1 = rates(p0x, p0y, th0, v0x, v0y, w0)
+        # stage 2: s0 + h k1, k1 = (v0, w0, a1, b1)
+        v2x, v2y, w2 = v0x + h * a1x, v0y + h * a1y, w0 + h * b1
+        a2x, a2y, b2 = rates(p0x + h * v0x, p0y + h * v0y, th0 + h * w0, v2x, v2y, w2)
+        # stage 3: s0 + h k2, k2 = (v2, w2, a2, b2)
+        v3x, v3y, w3 = v0x + h * a2x, v0y + h * a2y, w0 + h * b2
+        a3x, a3y, b3 = rates(p0x + h * v2x, p0y + h * v2y, th0 + h * w2, v3x, v3y, w3)
+        # stage 4: s0 + dt k3
+        v4x, v4y, w4 = v0x + dt * a3x, v0y + dt * a3y, w0 + dt * b3
+        a4x, a4y, b4 = rates(p0x + dt * v3x, p0y + dt * v3y, th0 + dt * w3, v4x, v4y, w4)
         self.state = LoadState(
-            p_c=(s0.p_c[0] + dt * comb(0, 0), s0.p_c[1] + dt * comb(0, 1)),
-            theta=s0.theta + dt * comb(1),
-            v_c=(s0.v_c[0] + dt * comb(2, 0), s0.v_c[1] + dt * comb(2, 1)),
-            omega=s0.omega + dt * comb(3))
+            p_c=(p0x + dt * ((v0x + 2 * v2x + 2 * v3x + v4x) / 6.0),
+                 p0y + dt * ((v0y + 2 * v2y + 2 * v3y + v4y) / 6.0)),
+            theta=th0 + dt * ((w0 + 2 * w2 + 2 * w3 + w4) / 6.0),
+            v_c=(v0x + dt * ((a1x + 2 * a2x + 2 * a3x + a4x) / 6.0),
+                 v0y + dt * ((a1y + 2 * a2y + 2 * a3y + a4y) / 6.0)),
+            omega=w0 + dt * ((b1 + 2 * b2 + 2 * b3 + b4) / 6.0))
         self.t += dt

@@ -46,7 +46,7 @@ import random
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-from hardware.forces import ThrustModel, turret_command, turret_force_world
+from hardware.forces import ThrustModel, turret_force_world, unlimited_inverse
 from hardware.pose_velocity import BodyPose, PlanarPose
 from hardware.sim.load import LoadParams, LoadState, RigidLoad, Truth, Vec2
 
@@ -224,7 +224,6 @@ class PlatformPhysics:
         self.servo_cmd_rad = [0.0] * n
         self.forces: list[Vec2] = [(0.0, 0.0)] * n
         self._rng = random.Random(seed)
-        self._unlimited = ThrustModel.unlimited(self.profile.thrust.k_w)
 
     # --- state ---------------------------------------------------------------------------------
 
@@ -333,10 +332,8 @@ class PlatformPhysics:
         step's initial yaw, so that ``rotor_hz``/``servo_rad`` stay meaningful."""
         if len(forces) != self.n:
             raise ValueError(f"expected {self.n} forces, got {len(forces)}")
-        yaw = self.load.state.theta
-        for i, f in enumerate(forces):
-            cmd = turret_command(f, yaw, self._unlimited, self.servo_rad[i])
-            self.rotor_hz[i] = self.rotor_cmd_hz[i] = cmd.rotor_hz
-            self.servo_rad[i] = self.servo_cmd_rad[i] = cmd.servo_rad
+        rotors, servos = unlimited_inverse(forces, self.load.state.theta, self.k_w, self.servo_rad)
+        self.rotor_hz[:] = self.rotor_cmd_hz[:] = rotors
+        self.servo_rad[:] = self.servo_cmd_rad[:] = servos
         self.forces = list(forces)
         self.load.step(self.forces, dt)

@@ -43,7 +43,7 @@ from hardware.backend import AgentMeasurement, Command, RigTick, blended, comman
 from hardware.forces import turret_commands, turret_force_world
 from hardware.pose_velocity import PlanarVelocityTracker
 from hardware.sim.excitation import Excitation, ExcitationProfile
-from hardware.sim.load import LoadParams, Vec2
+from hardware.sim.load import LoadParams, Truth, Vec2
 from hardware.sim.platform import (
     PROFILE_NAMES,
     MocapPoses,
@@ -187,10 +187,12 @@ class SimRig:
         desired = self._desired(t, commands)
         if commands is not None and not self._ideal:
             desired = self._allocated(desired)
+        truth = self.physics.truth()
+        velocities: Sequence[Vec2]
         if self._ideal:
             self._forces = desired
             forces = desired
-            velocities = self.physics.load.contact_velocities()
+            velocities = truth.contact_velocities
             for a in self.agents:
                 self.velocity_times[a] = t
             rotor, servo = self.physics.rotor_hz, self.physics.servo_rad
@@ -201,8 +203,8 @@ class SimRig:
                       for w, s in zip(self._rotor_meas, self._servo_meas)]
             velocities = self._vel
             rotor, servo = self._rotor_meas, self._servo_meas
-        meas = {a: AgentMeasurement(f=f, vel=v) for a, f, v in zip(self.agents, forces, velocities)}
-        return RigTick(k=k, t=t, meas=meas, truth=self._truth(), status=self._status(rotor, servo))
+        meas = {a: AgentMeasurement(f, v) for a, f, v in zip(self.agents, forces, velocities)}
+        return RigTick(k, t, meas, self._truth_message(truth), self._status(rotor, servo))
 
     def _desired(self, t: float, commands: Mapping[int, Command] | None) -> list[Vec2]:
         """The world force (N) each turret is asked for: the excitation in open loop; in closed
@@ -321,12 +323,12 @@ class SimRig:
     # --- truth and status ----------------------------------------------------------------------
 
     def _drain(self, dt: float) -> None:
-        load = sum(abs(w) ** 3 for w in self.physics.rotor_hz)
+        load = sum([abs(w) ** 3 for w in self.physics.rotor_hz])
         v = self.battery_v - dt * (BATTERY_IDLE_DRAIN_V_S + BATTERY_ROTOR_DRAIN_V_S_HZ3 * load)
         self.battery_v = max(BATTERY_EMPTY_V, v)
 
-    def _truth(self) -> dict[str, object]:
-        truth = self.physics.truth().as_message()
+    def _truth_message(self, now: Truth) -> dict[str, object]:
+        truth = now.as_message()
         fr = self.profile.friction
         if fr is not None:  # an extension of the truth message: what the oracle feeds forward
             truth["friction"] = [fr.viscous, fr.coulomb, fr.rot_viscous, fr.rot_coulomb]
