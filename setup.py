@@ -22,7 +22,7 @@ from setuptools import setup
 HOT = [*sorted(glob("agents/estimator/*.py")), "agents/runtime/agent_runtime.py",
        "agents/runtime/latency.py", "transport/delivery.py", "agents/apps/agent_process.py",
        "agents/formats/wire.py", "transport/inbox.py", "transport/bridge.py", "transport/codec.py",
-       "transport/validators.py"]
+       "transport/validators.py", "transport/checks.py"]
 # Not transport/faults.py: compiled frozen dataclasses cannot be pickled (mypyc/mypyc#1213), and
 # a sweep started with the spawn method (macOS) pickles fault plans.
 

@@ -45,9 +45,10 @@ def test_the_receive_path_is_compiled(tmp_path: Path) -> None:
     """The modules every received message goes through load compiled, the generated validators
     included (exec'd or missing from setup.py's list, they would run interpreted)."""
     out = python(["-c", "import transport.codec as c, transport.validators as v, "
-                  "agents.formats.wire as w; print(c.__file__, v.__file__, w.__file__)"],
+                  "transport.checks as k, agents.formats.wire as w; "
+                  "print(c.__file__, v.__file__, k.__file__, w.__file__)"],
                  tmp_path, source=False).stdout.split()
-    assert len(out) == 3 and all(f.endswith(".so") for f in out), out
+    assert len(out) == 4 and all(f.endswith(".so") for f in out), out
 
 
 @pytest.mark.slow

@@ -49,9 +49,6 @@ BATCH_VERSION: Final = 2
 BATCH_KINDS = frozenset({"meas", "share", "truth", "estimate"})
 MAX_BATCH: Final = 64
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
-# Nesting bound of free-form payload parts (fault specs): deep enough for any real spec,
-# shallow enough that a hostile payload cannot exhaust the Python stack.
-MAX_NESTING = 16
 
 
 class MessageError(ValueError):

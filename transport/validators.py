@@ -10,142 +10,23 @@ the text of transport.codec.MessageError's ``reason``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from typing import Any, Final
 
-MAX_NESTING: Final = 16
+from transport.checks import (
+    is_aux_map,
+    is_float_list,
+    is_id_map_float,
+    is_id_map_vec2,
+    is_int,
+    is_nested,
+    is_records,
+    is_vec2,
+    is_vec2_list,
+    num,
+)
+
 _ABSENT: Final = object()  # what m.get gives for a key m lacks
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _is_num(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-def _num(x: Any) -> bool:
-    if type(x) is float:
-        return x - x == 0.0  # false for NaN and +-inf; math.isfinite would be a call into Python
-    return type(x) is int or _is_num(x)
-
-
-def _is_vec2(x: Any) -> bool:
-    if type(x) is list and len(x) == 2:
-        a, b = x
-        if type(a) is float and type(b) is float:
-            return a - a == 0.0 and b - b == 0.0
-        return _num(a) and _num(b)
-    if isinstance(x, (list, tuple)) and len(x) == 2:
-        a, b = x
-        return _num(a) and _num(b)
-    return False
-
-
-def _is_vec2_list(x: Any) -> bool:
-    if type(x) is tuple:
-        x = list(x)  # rare (a local message); a loop over a list compiles to indexing
-    if type(x) is not list:
-        return False
-    for item in x:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
-        if not _is_vec2(item):
-            return False
-    return True
-
-
-def _is_float_list(x: Any) -> bool:
-    if type(x) is tuple:
-        x = list(x)  # rare (a local message); a loop over a list compiles to indexing
-    if type(x) is not list:
-        return False
-    for item in x:
-        if type(item) is float:
-            if item - item != 0.0:  # NaN or +-inf
-                return False
-        elif not _num(item):
-            return False
-    return True
-
-
-def _is_agent_id(key: Any) -> bool:
-    # Same spelling rule as transport.keys: decimal, no sign, no leading zero.
-    return type(key) is str and key.isascii() and key.isdigit() and key[0] != "0"
-
-
-def _is_id_map_vec2(x: Any) -> bool:
-    if type(x) is not dict:
-        return False
-    for key, value in x.items():
-        if not _is_agent_id(key):
-            return False
-        if value is None:
-            continue
-        if type(value) is list and len(value) == 2:  # what msgpack gives, without a call
-            a, b = value
-            if type(a) is float and type(b) is float and a - a == 0.0 and b - b == 0.0:
-                continue
-        if not _is_vec2(value):
-            return False
-    return True
-
-
-def _is_id_map_float(x: Any) -> bool:
-    if type(x) is not dict:
-        return False
-    for key, value in x.items():
-        if not _is_agent_id(key) or (value is not None and not _num(value)):
-            return False
-    return True
-
-
-def _is_aux_map(x: Any) -> bool:
-    if type(x) is not dict:
-        return False
-    for key, value in x.items():
-        if type(key) is not str or not (_num(value) or _is_float_list(value)):
-            return False
-    return True
-
-
-def _is_record(x: Any) -> bool:
-    if type(x) is not list or len(x) != 6:
-        return False
-    origin, block, epoch, ready, sums, edges = x
-    return (_is_int(origin) and origin >= 1 and _is_int(block) and block >= 0
-            and _is_int(epoch) and 0 <= epoch <= block and type(ready) is bool
-            and _is_float_list(sums) and len(sums) > 0 and len(sums) % 3 == 0
-            and _is_id_map_vec2(edges))
-
-
-def _is_records(x: Any) -> bool:
-    if type(x) is not list:
-        return False
-    for item in x:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
-        if not _is_record(item):
-            return False
-    return True
-
-
-def _is_nested_value(x: Any, depth: int) -> bool:
-    cls = type(x)
-    if cls is str or cls is bool or _num(x):
-        return True
-    if depth >= MAX_NESTING:
-        return False
-    if cls is list or cls is tuple:
-        return all(_is_nested_value(item, depth + 1) for item in x)
-    if cls is dict:
-        return all(
-            type(key) is str and _is_nested_value(value, depth + 1)
-            for key, value in x.items()
-        )
-    return False
-
-
-def _is_nested(x: Any) -> bool:
-    return type(x) is dict and _is_nested_value(x, 0)
 
 
 def validate_meas(m: Any, fill: bool) -> str | None:
@@ -161,36 +42,36 @@ def validate_meas(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["f"]
     except KeyError:
         return "missing field 'f'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'f': expected vec2"
     try:
         x = m["vel"]
     except KeyError:
         return "missing field 'vel'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'vel': expected vec2"
     x = m.get("tau", _ABSENT)
     if x is _ABSENT:
         if fill:
             m["tau"] = 0.0
-    elif not ((type(x) is float and x - x == 0.0) or _num(x)):
+    elif not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'tau': expected finite float"
     x = m.get("wall", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'wall': expected finite float"
     return None
 
@@ -208,64 +89,64 @@ def validate_truth(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["p_c"]
     except KeyError:
         return "missing field 'p_c'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'p_c': expected vec2"
     try:
         x = m["theta"]
     except KeyError:
         return "missing field 'theta'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'theta': expected finite float"
     try:
         x = m["v_c"]
     except KeyError:
         return "missing field 'v_c'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'v_c': expected vec2"
     try:
         x = m["omega"]
     except KeyError:
         return "missing field 'omega'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'omega': expected finite float"
     try:
         x = m["contacts"]
     except KeyError:
         return "missing field 'contacts'"
-    if not _is_vec2_list(x):
+    if not is_vec2_list(x):
         return "field 'contacts': expected list of vec2"
     try:
         x = m["m"]
     except KeyError:
         return "missing field 'm'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'm': expected finite float"
     try:
         x = m["J"]
     except KeyError:
         return "missing field 'J'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'J': expected finite float"
     x = m.get("z_c", _ABSENT)
     if x is not _ABSENT and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'z_c': expected vec2"
     x = m.get("z", _ABSENT)
-    if x is not _ABSENT and not _is_vec2_list(x):
+    if x is not _ABSENT and not is_vec2_list(x):
         return "field 'z': expected list of vec2"
     return None
 
@@ -283,67 +164,67 @@ def validate_share(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["vel"]
     except KeyError:
         return "missing field 'vel'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'vel': expected vec2"
     try:
         x = m["deg"]
     except KeyError:
         return "missing field 'deg'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'deg': expected int >= 0"
     try:
         x = m["zij"]
     except KeyError:
         return "missing field 'zij'"
-    if not _is_id_map_vec2(x):
+    if not is_id_map_vec2(x):
         return "field 'zij': expected map agent id -> vec2 or null"
     try:
         x = m["z"]
     except KeyError:
         return "missing field 'z'"
     if x is not None and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'z': expected vec2 or null"
     try:
         x = m["xf"]
     except KeyError:
         return "missing field 'xf'"
     if x is not None and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'xf': expected vec2 or null"
     try:
         x = m["xeta"]
     except KeyError:
         return "missing field 'xeta'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'xeta': expected finite float or null"
     try:
         x = m["omega"]
     except KeyError:
         return "missing field 'omega'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'omega': expected finite float or null"
     x = m.get("ready", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is int or _is_int(x)) and x >= 0):
+    if x is not _ABSENT and not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'ready': expected int >= 0"
     x = m.get("aux", _ABSENT)
-    if x is not _ABSENT and not _is_aux_map(x):
+    if x is not _ABSENT and not is_aux_map(x):
         return "field 'aux': expected map str -> float or list of floats"
     x = m.get("ledger", _ABSENT)
-    if x is not _ABSENT and not _is_records(x):
+    if x is not _ABSENT and not is_records(x):
         return "field 'ledger': expected list of ledger records [origin, block, epoch, ready, sums, edges]"
     return None
 
@@ -361,71 +242,71 @@ def validate_estimate(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["omega"]
     except KeyError:
         return "missing field 'omega'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'omega': expected finite float or null"
     try:
         x = m["z"]
     except KeyError:
         return "missing field 'z'"
     if x is not None and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'z': expected vec2 or null"
     try:
         x = m["z_c"]
     except KeyError:
         return "missing field 'z_c'"
     if x is not None and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'z_c': expected vec2 or null"
     try:
         x = m["J"]
     except KeyError:
         return "missing field 'J'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'J': expected finite float or null"
     try:
         x = m["m"]
     except KeyError:
         return "missing field 'm'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'm': expected finite float or null"
     try:
         x = m["v_c"]
     except KeyError:
         return "missing field 'v_c'"
     if x is not None and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'v_c': expected vec2 or null"
     try:
         x = m["f_mean"]
     except KeyError:
         return "missing field 'f_mean'"
     if x is not None and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'f_mean': expected vec2 or null"
     try:
         x = m["eta"]
     except KeyError:
         return "missing field 'eta'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'eta': expected finite float or null"
     try:
         x = m["d"]
     except KeyError:
         return "missing field 'd'"
-    if x is not None and not _is_id_map_float(x):
+    if x is not None and not is_id_map_float(x):
         return "field 'd': expected map agent id -> float or null or null"
     try:
         x = m["phase"]
@@ -434,25 +315,25 @@ def validate_estimate(m: Any, fill: bool) -> str | None:
     if type(x) is not str:
         return "field 'phase': expected str"
     x = m.get("lat_ms", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'lat_ms': expected finite float"
     x = m.get("stale", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is int or _is_int(x)) and x >= 0):
+    if x is not _ABSENT and not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'stale': expected int >= 0"
     x = m.get("late", _ABSENT)
     if x is not _ABSENT and type(x) is not bool:
         return "field 'late': expected bool"
     x = m.get("viscous", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'viscous': expected finite float"
     x = m.get("coulomb", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'coulomb': expected finite float"
     x = m.get("rot_viscous", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'rot_viscous': expected finite float"
     x = m.get("rot_coulomb", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'rot_coulomb': expected finite float"
     return None
 
@@ -470,26 +351,26 @@ def validate_command(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["f"]
     except KeyError:
         return "missing field 'f'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'f': expected vec2"
     x = m.get("w", _ABSENT)
     if x is _ABSENT:
         if fill:
             m["w"] = 1.0
-    elif not ((type(x) is float and x - x == 0.0) or _num(x)):
+    elif not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'w': expected finite float"
     x = m.get("mode", _ABSENT)
     if x is not _ABSENT and type(x) is not str:
@@ -510,33 +391,33 @@ def validate_desired(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["v_d"]
     except KeyError:
         return "missing field 'v_d'"
     if not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'v_d': expected vec2"
     try:
         x = m["omega_d"]
     except KeyError:
         return "missing field 'omega_d'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'omega_d': expected finite float"
     x = m.get("a_d", _ABSENT)
     if x is not _ABSENT and not ((type(x) is list and len(x) == 2 and type(a := x[0]) is float
-            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or _is_vec2(x)):
+            and type(b := x[1]) is float and a - a == 0.0 and b - b == 0.0) or is_vec2(x)):
         return "field 'a_d': expected vec2"
     x = m.get("omega_dot_d", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'omega_dot_d': expected finite float"
     try:
         x = m["mode"]
@@ -548,7 +429,7 @@ def validate_desired(m: Any, fill: bool) -> str | None:
         x = m["w"]
     except KeyError:
         return "missing field 'w'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'w': expected finite float"
     return None
 
@@ -566,31 +447,31 @@ def validate_status(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["rotor_hz"]
     except KeyError:
         return "missing field 'rotor_hz'"
-    if not _is_float_list(x):
+    if not is_float_list(x):
         return "field 'rotor_hz': expected list of finite floats"
     try:
         x = m["servo_rad"]
     except KeyError:
         return "missing field 'servo_rad'"
-    if not _is_float_list(x):
+    if not is_float_list(x):
         return "field 'servo_rad': expected list of finite floats"
     try:
         x = m["battery_v"]
     except KeyError:
         return "missing field 'battery_v'"
-    if x is not None and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not None and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'battery_v': expected finite float or null"
     try:
         x = m["armed"]
@@ -623,16 +504,16 @@ def validate_faults(m: Any, fill: bool) -> str | None:
     if not (type(x) is int and x == 1):
         return "unsupported version"
     x = m.get("k", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is int or _is_int(x)) and x >= 0):
+    if x is not _ABSENT and not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     x = m.get("t", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["spec"]
     except KeyError:
         return "missing field 'spec'"
-    if not _is_nested(x):
+    if not is_nested(x):
         return "field 'spec': expected map of numbers, strings, bools, lists and maps"
     x = m.get("id", _ABSENT)
     if x is not _ABSENT and type(x) is not str:
@@ -650,10 +531,10 @@ def validate_stop(m: Any, fill: bool) -> str | None:
     if not (type(x) is int and x == 1):
         return "unsupported version"
     x = m.get("k", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is int or _is_int(x)) and x >= 0):
+    if x is not _ABSENT and not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     x = m.get("t", _ABSENT)
-    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["reason"]
@@ -677,13 +558,13 @@ def validate_faults_ack(m: Any, fill: bool) -> str | None:
         x = m["k"]
     except KeyError:
         return "missing field 'k'"
-    if not ((type(x) is int or _is_int(x)) and x >= 0):
+    if not ((type(x) is int or is_int(x)) and x >= 0):
         return "field 'k': expected int >= 0"
     try:
         x = m["t"]
     except KeyError:
         return "missing field 't'"
-    if not ((type(x) is float and x - x == 0.0) or _num(x)):
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 't': expected finite float"
     try:
         x = m["ok"]
@@ -698,7 +579,7 @@ def validate_faults_ack(m: Any, fill: bool) -> str | None:
         x = m["spec"]
     except KeyError:
         return "missing field 'spec'"
-    if not _is_nested(x):
+    if not is_nested(x):
         return "field 'spec': expected map of numbers, strings, bools, lists and maps"
     x = m.get("id", _ABSENT)
     if x is not _ABSENT and type(x) is not str:
