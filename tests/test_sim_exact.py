@@ -1,6 +1,6 @@
 """The simulated rig's hot paths against the textbook forms they replaced, bit for bit.
 
-RigidLoad.step is RK4 written out on plain floats, RigidLoad.truth keeps the last instant,
+RigidLoad.step is RK4 written out on plain floats, RigidLoad.truth computed in one pass,
 forces.unlimited_inverse is turret_commands without the limit checks: all for the CPU of the
 hardware process (benchmarks/rig_cpu.py). What they compute must not move by one bit: the ideal
 rig and the offline load model share them, so their bit-for-bit match (test_sim_platform.py)
@@ -95,28 +95,24 @@ def test_rk4_step_is_the_textbook_one_bit_for_bit(friction, torqued):
     assert all(math.isfinite(v) for v in (*st.p_c, st.theta, *st.v_c, st.omega))
 
 
-def test_truth_is_kept_while_the_instant_is_the_same_and_never_served_stale():
-    load = RigidLoad(LoadParams.rospo(), LoadState(theta=0.4, v_c=(0.1, 0.0), omega=0.8), t=1.0)
-    first = load.truth()
-    assert load.truth() is first  # the excitation's split and the published truth share it
-
-    load.step([(0.5, 0.0)] * 4, 0.002)
-    stepped = load.truth()
-    assert stepped is not first and stepped.t == 1.002 and stepped.omega == load.state.omega
-
-    load.state.omega = 2.0  # in place
-    assert load.truth().omega == 2.0
-    load.state = LoadState(p_c=(1.0, 2.0))
-    assert load.truth().p_c == (1.0, 2.0)
-    load.t = 5.0
-    assert load.truth().t == 5.0
-    load.params = LoadParams.random(2, 3)
-    assert len(load.truth().contacts) == 3
-
-    # what it serves is what a fresh load in the same state computes
-    fresh = RigidLoad(load.params, replace(load.state), t=load.t).truth()
-    names = [f.name for f in fields(Truth)]
-    assert bits([getattr(load.truth(), n) for n in names]) == bits([getattr(fresh, n) for n in names])
+def test_truth_is_the_textbook_one_bit_for_bit():
+    rng = random.Random(5)
+    for params in (LoadParams.rospo(), LoadParams.random(3, 5), LoadParams.random(4, 8)):
+        load = RigidLoad(params, LoadState(p_c=(rng.uniform(-1, 1), rng.uniform(-1, 1)),
+                                           theta=rng.uniform(-7, 7), v_c=(0.1, -0.03),
+                                           omega=rng.uniform(-2, 2)), t=rng.uniform(0, 60))
+        pts = load.contact_positions()
+        n = len(pts)
+        g = (sum(p[0] for p in pts) / n, sum(p[1] for p in pts) / n)
+        pc = load.state.p_c
+        expected = Truth(t=load.t, p_c=pc, theta=load.state.theta, v_c=load.state.v_c,
+                         omega=load.state.omega, contacts=tuple(pts),
+                         contact_velocities=tuple(load.contact_velocities()),
+                         z=tuple((p[0] - g[0], p[1] - g[1]) for p in pts),
+                         z_c=(g[0] - pc[0], g[1] - pc[1]), m=params.mass, J=params.inertia)
+        names = [f.name for f in fields(Truth)]
+        got = load.truth()
+        assert bits([getattr(got, k) for k in names]) == bits([getattr(expected, k) for k in names])
 
 
 def test_unlimited_inverse_is_turret_commands_without_limits_bit_for_bit():

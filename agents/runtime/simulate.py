@@ -50,13 +50,14 @@ def simulate_load(params: LoadParams, agents: Sequence[int], *, duration_s: floa
     for k in range(n_ticks):
         t = k * dt
         load.t = t
-        forces = excitation.forces(load, t)
+        truth = load.truth()
+        forces = excitation.forces(load, t, truth)
         if friction is not None:  # feed-forward of the friction wrench at the tick's state
             (ex, ey), et = friction.wrench(load.state)
-            extra = allocate_forces(load, (-ex, -ey), -et)
+            extra = allocate_forces(load, (-ex, -ey), -et, truth)
             forces = [(f[0] + e[0], f[1] + e[1]) for f, e in zip(forces, extra)]
         vels = load.contact_velocities()
-        truths.append(load.truth())
+        truths.append(truth)
         by_agent = {}
         for a, f, v in zip(agents, forces, vels):
             if vel_noise_std:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hardware.sim.load import RigidLoad, Vec2
+from hardware.sim.load import RigidLoad, Truth, Vec2
 
 
 def smoothstep(x: float) -> tuple[float, float]:
@@ -80,9 +80,11 @@ class ExcitationProfile:
         return w_d, dw_d
 
 
-def allocate_forces(load: RigidLoad, F: Vec2, tau: float) -> list[Vec2]:
-    """Contact forces (N, world) with net force F (N) and net moment tau (N·m) about the CoM."""
-    truth = load.truth()
+def allocate_forces(load: RigidLoad, F: Vec2, tau: float, truth: Truth | None = None) -> list[Vec2]:
+    """Contact forces (N, world) with net force F (N) and net moment tau (N·m) about the CoM;
+    `truth`: the load's truth now, when the caller has it already (the rig makes one per tick)."""
+    if truth is None:
+        truth = load.truth()
     zc, zs = truth.z_c, truth.z
     s = sum([z[0] * z[0] + z[1] * z[1] for z in zs])
     c = (tau - (-zc[1] * F[0] + zc[0] * F[1])) / s
@@ -97,7 +99,8 @@ class Excitation:
     def __init__(self, profile: ExcitationProfile) -> None:
         self.profile = profile
 
-    def forces(self, load: RigidLoad, t: float) -> list[Vec2]:
+    def forces(self, load: RigidLoad, t: float, truth: Truth | None = None) -> list[Vec2]:
+        """The contact forces (N, world) at time t; `truth` as for :func:`allocate_forces`."""
         p = self.profile
         v_d, a_d, w_d, dw_d = p.desired(t)
         st = load.state
@@ -105,4 +108,4 @@ class Excitation:
         F = (m * (a_d[0] + p.k_v * (v_d[0] - st.v_c[0])),
              m * (a_d[1] + p.k_v * (v_d[1] - st.v_c[1])))
         tau = J * (dw_d + p.k_omega * (w_d - st.omega))
-        return allocate_forces(load, F, tau)
+        return allocate_forces(load, F, tau, truth)

@@ -147,8 +147,6 @@ class RigidLoad:
     state: LoadState = field(default_factory=LoadState)
     external: ExternalWrench | None = None
     t: float = 0.0
-    _last_truth: tuple[LoadParams, Truth] | None = field(
-        default=None, init=False, repr=False, compare=False)
 
     def world_offsets(self, theta: float | None = None) -> list[Vec2]:
         th = self.state.theta if theta is None else theta
@@ -165,20 +163,8 @@ class RigidLoad:
         return [(vx - w * oy, vy + w * ox) for ox, oy in self.world_offsets()]
 
     def truth(self) -> Truth:
-        """Ground truth now.
-
-        The simulated rig asks for the same instant twice per tick (the excitation's force split,
-        then the truth it publishes), so the last one is served again while the parameters, the
-        time and the state's fields are the very objects it was made from. Anything that changes
-        them (a step, a new state, a field assigned in place) puts new objects there: a kept
-        truth is never stale."""
+        """Ground truth now (the rig and the simulator make one per tick and hand it round)."""
         st = self.state
-        memo = self._last_truth
-        if memo is not None:
-            params, last = memo
-            if (params is self.params and last.t is self.t and last.p_c is st.p_c
-                    and last.theta is st.theta and last.v_c is st.v_c and last.omega is st.omega):
-                return last
         c, s = math.cos(st.theta), math.sin(st.theta)
         offsets = [(c * r[0] - s * r[1], s * r[0] + c * r[1]) for r in self.params.contacts]
         (px, py), (vx, vy), w = st.p_c, st.v_c, st.omega
@@ -186,12 +172,10 @@ class RigidLoad:
         n = len(pts)
         gx = sum([p[0] for p in pts]) / n
         gy = sum([p[1] for p in pts]) / n
-        truth = Truth(self.t, st.p_c, st.theta, st.v_c, w, tuple(pts),
-                      tuple([(vx - w * oy, vy + w * ox) for ox, oy in offsets]),
-                      tuple([(x - gx, y - gy) for x, y in pts]), (gx - px, gy - py),
-                      self.params.mass, self.params.inertia)
-        self._last_truth = (self.params, truth)
-        return truth
+        return Truth(self.t, st.p_c, st.theta, st.v_c, w, tuple(pts),
+                     tuple([(vx - w * oy, vy + w * ox) for ox, oy in offsets]),
+                     tuple([(x - gx, y - gy) for x, y in pts]), (gx - px, gy - py),
+                     self.params.mass, self.params.inertia)
 
     def step(self, forces: Sequence[Vec2], dt: float, torques: Sequence[float] = ()) -> None:
         """Advance by dt (s) with contact forces (N, world frame) and torques (N·m) held.

@@ -184,10 +184,10 @@ class SimRig:
         self.physics.load.t = t
         self._k, self._t = k, t
 
-        desired = self._desired(t, commands)
+        truth = self.physics.truth()  # one per tick: the excitation's split uses it too
+        desired = self._desired(t, commands, truth)
         if commands is not None and not self._ideal:
             desired = self._allocated(desired)
-        truth = self.physics.truth()
         velocities: Sequence[Vec2]
         if self._ideal:
             self._forces = desired
@@ -206,7 +206,8 @@ class SimRig:
         meas = {a: AgentMeasurement(f, v) for a, f, v in zip(self.agents, forces, velocities)}
         return RigTick(k, t, meas, self._truth_message(truth), self._status(rotor, servo))
 
-    def _desired(self, t: float, commands: Mapping[int, Command] | None) -> list[Vec2]:
+    def _desired(self, t: float, commands: Mapping[int, Command] | None,
+                 truth: Truth) -> list[Vec2]:
         """The world force (N) each turret is asked for: the excitation in open loop; in closed
         loop each agent's command, blended with the excitation by its weight (an agent still
         learning sends weight 0), 0 N for an agent without a valid command."""
@@ -214,7 +215,7 @@ class SimRig:
         if self._stopped:
             return [(0.0, 0.0)] * n
         if commands is None:
-            return self.excitation.forces(self.physics.load, t)
+            return self.excitation.forces(self.physics.load, t, truth)
         parts: list[tuple[Vec2, float] | None] = []
         for a in self.agents:
             c = commands.get(a)
@@ -228,7 +229,7 @@ class SimRig:
                 if self.rejected["bad command"] == 1:
                     log.warning("ignored a force command for agent %s: %s", a, exc)
                 parts.append(None)
-        excitation = self.excitation.forces(self.physics.load, t) \
+        excitation = self.excitation.forces(self.physics.load, t, truth) \
             if any(p is not None and p[1] < 1.0 for p in parts) else None
         out: list[Vec2] = []
         for i, p in enumerate(parts):
