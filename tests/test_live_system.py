@@ -191,7 +191,9 @@ def test_ctrl_c_stops_everything_and_leaves_a_readable_recording(tmp_path: Path)
 
 def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_path: Path) -> None:
     summary, record = tmp_path / "run.json", tmp_path / "run.mcap"
-    proc, ns, endpoint, _ = start_up(tmp_path, "--duration", "8s", "--summary", str(summary),
+    # 14 s: both changes below, each a fresh process waiting for four acks, must reach the run
+    # while it lasts, on a machine twice as slow beside a busy loop (8 s was not always enough).
+    proc, ns, endpoint, _ = start_up(tmp_path, "--duration", "14s", "--summary", str(summary),
                                      "--record", str(record), "--drop", "0.2", "--delay", "6ms",
                                      "--jitter", "2ms", "--seed", "5")
     wait_until_ticking(endpoint, ns)
@@ -202,7 +204,7 @@ def test_live_fault_statistics_agree_with_offline_and_faults_change_live(tmp_pat
     assert changed.returncode == 0, changed.stderr
     applied = re.findall(r"agent (\d): applied from rig time t = ([\d.]+) s", changed.stderr)
     assert sorted(a for a, _ in applied) == ["1", "2", "3", "4"], changed.stderr
-    assert all(0.5 < float(t) < 8.0 for _, t in applied)
+    assert all(0.5 < float(t) < 14.0 for _, t in applied)
     # A change the running topology has no link for: every agent refuses it, and says why.
     refused = subprocess.run(
         [sys.executable, "-m", "agents", "faults", "set", "--link", "1-4", "--drop", "1",
