@@ -4,10 +4,11 @@ The same `AgentRuntime` runs in the agent process (events from Zenoh, monotonic 
 replay (events from a file, rig time). Here a host is emulated event by event: measurements reach
 each agent with scheduling jitter, agents step in whatever order their inputs allow, a share
 reaches a neighbour after a random physical latency — sometimes before that neighbour has stepped
-the same tick — and nothing is ever compared with a timing margin. While every share physically
-arrives before the receiver's next measurement, the runtime's wait makes the estimates byte for
-byte those of replay, under any fault setting. When shares come late (an overloaded host), the
-runtime steps without them, counts it, and the estimates stay valid.
+the same tick; with batches, one share per batch — and nothing is ever compared with a timing
+margin. While every share physically arrives before the receiver's next measurement, the
+runtime's wait makes the estimates byte for byte those of replay, under any fault setting. When
+shares come late (an overloaded host), the runtime steps without them, counts it, and the
+estimates stay valid.
 """
 
 from __future__ import annotations
@@ -104,7 +105,9 @@ def emulated_host(topo, ticks: list[Tick], plan: FaultPlan, *, latency_s: tuple[
         while held is not None:
             share, est = runtime.step(held.meas)
             out[i].append(packed(est))
-            shares.append(share)
+            sent = runtime.outgoing(share)
+            if sent is not None:
+                shares.append(sent)
             held = runtime.next_step(now)
         if shares:
             for j in topo.neighbours(i):  # one publisher's samples keep their order (Zenoh)

@@ -126,6 +126,26 @@ def is_records(x: Any) -> bool:
     return True
 
 
+MAX_PAST: Final = 63
+"""Earlier ticks one share may carry (`share.past`): a batch is at most 64 ticks."""
+
+
+def is_tick_vels(x: Any) -> bool:
+    if type(x) is tuple:
+        x = list(x)  # rare (a local message); a loop over a list compiles to indexing
+    if type(x) is not list or len(x) > MAX_PAST:
+        return False
+    for item in x:
+        if type(item) is tuple:
+            item = list(item)
+        if type(item) is not list or len(item) != 3:
+            return False
+        k, vx, vy = item
+        if not ((type(k) is int or is_int(k)) and k >= 0 and num(vx) and num(vy)):
+            return False
+    return True
+
+
 def is_nested_value(x: Any, depth: int) -> bool:
     cls = type(x)
     if cls is str or cls is bool or num(x):

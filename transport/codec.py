@@ -110,6 +110,7 @@ TYPES: dict[str, str] = {
     "id_map_float": "map agent id -> float or null",
     "aux_map": "map str -> float or list of floats",
     "records": "list of ledger records [origin, block, epoch, ready, sums, edges]",
+    "tick_vels": "list of at most 63 [tick, v_x, v_y]",
     "nested": "map of numbers, strings, bools, lists and maps",
 }
 
@@ -157,6 +158,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "ready": optional("tick"),  # readiness hop count (see agents/estimator/messages.py)
         "aux": optional("aux_map"),  # extra consensus states of robust variants
         "ledger": optional("records"),  # team "ledger" records relayed (agents/estimator/ledger.py)
+        "past": optional("tick_vels"),  # [k, v_x, v_y] of the batch's earlier ticks, oldest first
     },
     "estimate": {
         **_HEADER,
@@ -465,6 +467,11 @@ _JSON_TYPES: dict[str, dict[str, Any]] = {
     "records": {
         "type": "array",
         "items": {"type": "array", "minItems": 6, "maxItems": 6},
+    },
+    "tick_vels": {
+        "type": "array", "maxItems": 63,
+        "items": {"type": "array", "prefixItems": [{"type": "integer", "minimum": 0}, _NUMBER, _NUMBER],
+                  "minItems": 3, "maxItems": 3},
     },
     "nested": {"type": "object"},
 }

@@ -45,6 +45,7 @@ REFUSES: dict[str, str] = {
     "id_map_float": "not is_id_map_float(x)",
     "aux_map": "not is_aux_map(x)",
     "records": "not is_records(x)",
+    "tick_vels": "not is_tick_vels(x)",
     "nested": "not is_nested(x)",
 }
 assert set(REFUSES) == set(TYPES)

@@ -21,6 +21,7 @@ from transport.checks import (
     is_int,
     is_nested,
     is_records,
+    is_tick_vels,
     is_vec2,
     is_vec2_list,
     num,
@@ -226,6 +227,9 @@ def validate_share(m: Any, fill: bool) -> str | None:
     x = m.get("ledger", _ABSENT)
     if x is not _ABSENT and not is_records(x):
         return "field 'ledger': expected list of ledger records [origin, block, epoch, ready, sums, edges]"
+    x = m.get("past", _ABSENT)
+    if x is not _ABSENT and not is_tick_vels(x):
+        return "field 'past': expected list of at most 63 [tick, v_x, v_y]"
     return None
 
 

@@ -2,9 +2,9 @@
 
 It subscribes only to its own measurement key and its neighbours' share keys (neighbour-only
 communication is enforced here: Zenoh's gossip makes the transport a full mesh), steps once per
-measurement, and publishes its share (every tick) and its estimate (every `estimate_every`-th
-tick: 100 Hz by default, what a table, a plot or a recording needs; every tick with 1), the
-ticks of one wake-up together in one sample each. Each
+measurement, and publishes its share (one per batch of ticks: `AgentRuntime.outgoing`) and its
+estimate (every `estimate_every`-th tick: 100 Hz by default, what a table, a plot or a recording
+needs; every tick with 1), those of one wake-up together in one sample each. Each
 neighbour's messages pass through the fault model of link j→i at arrival (docs/design.md: faults
 apply at the receiver), judged on rig time so that scheduled partitions happen at the same tick
 as offline.
@@ -263,7 +263,9 @@ class AgentNode:
         shares: list[dict[str, Any]] = []
         estimates: list[dict[str, Any]] = []
         while held is not None:
-            shares.append(self._step(held.meas, held.extra, estimates))
+            wire = self._step(held.meas, held.extra, estimates)
+            if wire is not None:
+                shares.append(wire)
             held = runtime.next_step(time.monotonic())
         if shares:
             self._publish_batch(self.share_pub, shares)
@@ -289,18 +291,21 @@ class AgentNode:
                                              "mode": command.mode, "w": command.weight})
 
     def _step(self, meas: Measurement, wall: float | None,
-              estimates: list[dict[str, Any]]) -> dict[str, Any]:
-        """One tick: step; returns the share to send, and adds the estimate to `estimates`
-        when it is due (they go out with the wake's shares, one sample for all)."""
-        share, est = self.runtime.step(meas)
-        wire = share_to_wire(share)
+              estimates: list[dict[str, Any]]) -> dict[str, Any] | None:
+        """One tick: step; returns the share to send (on a batch's last tick: it carries the
+        batch), and adds the estimate to `estimates` when it is due (they go out with the
+        wake's shares, one sample for all)."""
+        runtime = self.runtime
+        share, est = runtime.step(meas)
+        out_share = runtime.outgoing(share)
+        wire = share_to_wire(out_share) if out_share is not None else None
         # Latency: from the rig's publication of the measurement to ours of the share, every
         # tick (the estimate goes out with it, or on every `estimate_every`-th tick).
         lat = None
         late = False
         if wall is not None:
             lat = time.time() - wall
-            late = self.runtime.latency_observed(lat)
+            late = runtime.latency_observed(lat)
         now = time.monotonic()
         health = now - self.last_health >= self.opts.health_period_s
         if not health and meas.k % self.opts.estimate_every:

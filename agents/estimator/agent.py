@@ -207,10 +207,11 @@ class AgentEstimator:
 
     def _receive(self, inbox: Sequence[Share]) -> None:
         """Stage 1 for every new neighbour message, in tick order: ż_ij = v_i - v_j (m/s) with
-        the own velocity of the message's tick, into the edge's stages 2-3."""
+        the own velocity of the message's tick, into the edge's stages 2-3; a batch's share
+        brings the velocities of its earlier ticks too (`Share.past`), paired first."""
         if len(inbox) > 1:
             inbox = sorted(inbox, key=_SHARE_ORDER)
-        views, past = self.views, self._past
+        views = self.views
         for share in inbox:
             j = share.sender
             if j not in self._neighbour_set:
@@ -224,18 +225,29 @@ class AgentEstimator:
                 self._first_contact = False
                 if share.ready > 0 and self.edges_ready_at is None:
                     self.z = None  # the network was running before us
-            mine = past(share.k)
-            if mine is None:
-                self.counters[j]["unpaired"] += 1
-                continue
-            _, t_s, v_i, _ = mine
-            vel = share.vel
-            zdot = (v_i[0] - vel[0], v_i[1] - vel[1])
             edge = self.edges[j]
-            edge.add_sample(t_s, zdot)
-            new = self._omega_new
-            if new is not None and edge.ready and edge.omega_t == t_s and edge.omega is not None:
-                new.append((t_s, edge.omega))  # stage 6's term of this very tick (fresh ω_ij)
+            if share.past:
+                after = view.k if view is not None else -1
+                for k_p, vx, vy in share.past:
+                    if after < k_p < share.k:  # in order, newer than what we have: else a bad peer
+                        after = k_p
+                        self._pair(j, edge, k_p, vx, vy)
+                    else:
+                        self.counters[j]["old"] += 1
+            vel = share.vel
+            self._pair(j, edge, share.k, vel[0], vel[1])
+
+    def _pair(self, j: int, edge: EdgeEstimator, k: int, vx: float, vy: float) -> None:
+        """Stage 1 for neighbour j's velocity (vx, vy) m/s of tick k, if we still have ours."""
+        mine = self._past(k)
+        if mine is None:
+            self.counters[j]["unpaired"] += 1
+            return
+        _, t_s, v_i, _ = mine
+        edge.add_sample(t_s, (v_i[0] - vx, v_i[1] - vy))
+        new = self._omega_new
+        if new is not None and edge.ready and edge.omega_t == t_s and edge.omega is not None:
+            new.append((t_s, edge.omega))  # stage 6's term of this very tick (fresh ω_ij)
 
     def _antisymmetric_edge(self, j: int, view: Share, own_now: Vec2 | None,
                             t: float) -> Vec2 | None:

@@ -16,6 +16,11 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+WINDOW_MESSAGES = 16
+"""With batches, the ledger window covers at least this many messages (`EstimatorConfig.for_batch`)."""
+MAX_LEDGER_WINDOW = 32
+"""... and at most this many blocks: a record of every agent must fit one share's payload."""
+
 
 @dataclass(frozen=True)
 class EstimatorConfig:
@@ -241,6 +246,21 @@ class EstimatorConfig:
 
     def with_rate(self, rate_hz: float) -> EstimatorConfig:
         return replace(self, ts=1.0 / rate_hz)
+
+    def for_batch(self, batch_ticks: int) -> EstimatorConfig:
+        """The configuration for messages of `batch_ticks` ticks (`AgentRuntime`): the ledger
+        window grows to cover `WINDOW_MESSAGES` messages, ⌈WINDOW_MESSAGES·B / block_ticks⌉
+        blocks (at most `MAX_LEDGER_WINDOW`). With batches, one share per batch carries a relay
+        (`AgentRuntime.outgoing`), and a burst of L lost messages lasts L batches: the default 4
+        blocks (8 relays without batches) are 5 messages at B = 8. Offline, the noise-free line4
+        of benchmarks/delay_tolerance.py under bursts (20 ms, p 0.05, r 0.3) had ẑ_C 53 mm off
+        with 4 blocks at B = 8 and 6.5 mm with these 13 (at B = 4: 7.4 mm with 4, 2.7 mm with 7);
+        line:8 at 100 ± 20 ms and 30 % loss, B = 8: 27 mm with 4 blocks, 0.56 mm with 13."""
+        if batch_ticks <= 1 or self.team != "ledger":
+            return self
+        blocks = -(-WINDOW_MESSAGES * batch_ticks // self.ledger_block_ticks)
+        window = min(max(self.ledger_window, blocks), MAX_LEDGER_WINDOW)
+        return replace(self, ledger_window=window) if window != self.ledger_window else self
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)

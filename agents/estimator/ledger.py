@@ -32,6 +32,7 @@ from agents.estimator.planar import Vec2
 
 log = logging.getLogger(__name__)
 
+MAX_RECORD_BLOCKS = 64  # block sums a record may carry (config.MAX_LEDGER_WINDOW makes at most 32)
 _MAX_BLOCKS = 1024  # blocks of running sums kept per agent while waiting for the rest
 
 _EDGE_BLOCKS = 64  # blocks of edge vectors kept per edge end, to pair both ends' of one block
@@ -145,14 +146,16 @@ class Ledger:
     def merge(self, records: Iterable[Record]) -> bool:
         """Take what is new in `records` (any order, duplicates, stale ones); True if anything was."""
         changed = False
-        window = self.window
         for rec in records:
             a = rec.origin
             have = self.latest.get(a)
             if have is rec:
                 continue  # our own record relayed back, or a relay of one we have
-            if not rec.sums or len(rec.sums) > window or rec.block - len(rec.sums) + 1 < rec.epoch:
-                self._reject(rec, f"{len(rec.sums)} block sums for a window of {window} "
+            # A window other than ours is fine (an agent of another --batch: for_batch); more
+            # than any configuration makes is not.
+            if not rec.sums or len(rec.sums) > MAX_RECORD_BLOCKS or \
+                    rec.block - len(rec.sums) + 1 < rec.epoch:
+                self._reject(rec, f"{len(rec.sums)} block sums (at most {MAX_RECORD_BLOCKS}) "
                                   f"from epoch {rec.epoch}")
                 continue
             if have is None and len(self.latest) >= self.n:

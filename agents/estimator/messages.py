@@ -57,6 +57,9 @@ class Share:
     aux:   states of robust consensus variants (name -> floats)
     ledger: team "ledger": the newest record of every agent the sender has heard of (its own
            included), on relay ticks only (ledger.py)
+    past:  (k, v_x, v_y) of the earlier ticks of the sender's batch, oldest first (m/s): with
+           batches of B ticks one share goes out per batch, that of its last tick, and stage 1
+           still pairs every tick's velocity (AgentRuntime.outgoing packs them)
     """
 
     sender: int
@@ -73,13 +76,15 @@ class Share:
     flux: dict[int, tuple[float, ...]] = field(default_factory=dict)
     zflux: dict[int, Vec2] = field(default_factory=dict)
     ledger: tuple[Record, ...] = ()
+    past: tuple[tuple[int, float, float], ...] = ()
 
     def __init__(self, sender: int, k: int, t: float, vel: Vec2, deg: int,
                  zij: dict[int, Vec2 | None] | None = None, z: Vec2 | None = None,
                  consensus: tuple[tuple[float, ...], ...] = (), omega: float | None = None,
                  ready: int = 0, aux: dict[str, tuple[float, ...]] | None = None,
                  flux: dict[int, tuple[float, ...]] | None = None,
-                 zflux: dict[int, Vec2] | None = None, ledger: tuple[Record, ...] = ()) -> None:
+                 zflux: dict[int, Vec2] | None = None, ledger: tuple[Record, ...] = (),
+                 past: tuple[tuple[int, float, float], ...] = ()) -> None:
         self.sender = sender
         self.k = k
         self.t = t
@@ -94,6 +99,7 @@ class Share:
         self.flux = {} if flux is None else flux
         self.zflux = {} if zflux is None else zflux
         self.ledger = ledger
+        self.past = past
 
 
 @dataclass(slots=True, init=False)

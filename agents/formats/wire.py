@@ -44,6 +44,8 @@ def share_to_wire(s: Share) -> dict[str, Any]:
         msg["aux"] = aux
     if s.ledger:
         msg["ledger"] = [record_to_wire(r) for r in s.ledger]
+    if s.past:
+        msg["past"] = [[k, vx, vy] for k, vx, vy in s.past]
     return msg
 
 
@@ -108,9 +110,11 @@ def share_from_wire(sender: int, msg: Mapping[str, Any],
             ledger = tuple(record_from_wire(item) for item in records if not _is_known(item, known))
         else:
             ledger = tuple(record_from_wire(item) for item in records)
+    past = msg.get("past")
     return Share(sender, msg["k"], msg["t"], (vel[0], vel[1]), msg["deg"], zij,
                  None if z is None else (z[0], z[1]), tuple(stages), msg.get("omega"),
-                 int(msg.get("ready") or 0), extra, flux, zflux, ledger)
+                 int(msg.get("ready") or 0), extra, flux, zflux, ledger,
+                 tuple([(e[0], e[1], e[2]) for e in past]) if past else ())
 
 
 def _is_known(item: list[Any], known: Mapping[int, Record]) -> bool:

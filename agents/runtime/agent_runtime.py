@@ -42,6 +42,9 @@ from transport.link_model import LinkStats
 
 log = logging.getLogger(__name__)
 
+MAX_PAST = 63
+"""At most this many earlier ticks ride on one share (batches are at most 64 ticks)."""
+
 
 @dataclass
 class RuntimeOptions:
@@ -71,6 +74,7 @@ class AgentRuntime:
         self.i = agent
         self.neighbours = tuple(neighbours)
         self.options = options or RuntimeOptions()
+        config = config.for_batch(self.options.batch_ticks)
         self.estimator = AgentEstimator(agent, self.neighbours, n, config)
         self.ts = config.ts
         self.deliveries = DeliveryQueue(agent, self.neighbours, plan or FaultPlan())
@@ -90,6 +94,10 @@ class AgentRuntime:
         self.waits_expired = 0
         self.control: ControlLink | None = None  # closed loop: set by the driver
         self.command: Command | None = None  # the controller's, for the tick just stepped
+        self._pending: deque[Share] = deque()  # this batch's shares before its last tick
+        # The thesis's consensus ("consensus" team) iterates on fluxes a share carries on its
+        # own tick only: it gets every tick's share.
+        self._pack = config.team == "ledger"
 
     # -- events ---------------------------------------------------------------------------------
     def measurement(self, meas: Measurement, now: float, extra: Any = None) -> None:
@@ -200,6 +208,32 @@ class AgentRuntime:
         if self.control is not None:
             self.command = self.control.after_step(share, est)
         return share, est
+
+    def outgoing(self, share: Share) -> Share | None:
+        """What to send after stepping tick ``share.k``: with batches of B ticks, one share per
+        batch, that of its last tick, carrying the earlier ticks' velocities (`Share.past`, for
+        stage 1) and the batch's newest ledger relay; None on the other ticks. Everything else in
+        a share is state of which the receiver only keeps the newest (docs/design.md, "share").
+        With the "consensus" team every share goes out.
+        A batch whose last tick never came (a tick the rig dropped) rides with the next one."""
+        b = self.options.batch_ticks
+        if b == 1 or not self._pack:
+            return share
+        pending = self._pending
+        if share.k % b != b - 1:
+            if len(pending) == MAX_PAST:
+                pending.popleft()
+            pending.append(share)
+            return None
+        if pending:
+            share.past = tuple([(s.k, s.vel[0], s.vel[1]) for s in pending])
+            if not share.ledger:
+                for earlier in reversed(pending):  # a later relay holds all an earlier one does
+                    if earlier.ledger:
+                        share.ledger = earlier.ledger
+                        break
+            pending.clear()
+        return share
 
     def latency_observed(self, seconds: float) -> bool:
         """The driver measured rig publication → our step for the last tick; whether it was

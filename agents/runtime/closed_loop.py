@@ -90,7 +90,9 @@ def run_closed_loop(topo: Topology, config: EstimatorConfig, control: ControlOpt
             held = rt.next_step(t)
             assert held is not None  # on rig time every share is in: never waits
             share, est = rt.step(held.meas)
-            shares.append(share)
+            out = rt.outgoing(share)
+            if out is not None:
+                shares.append(out)
             final[i] = est
             command = rt.command
             assert command is not None

@@ -85,7 +85,9 @@ def replay(ticks: Iterable[Tick], topo: Topology, config: EstimatorConfig, *,
             if held is None:
                 raise ReplayError(f"tick {tick.k} of agent {i} does not follow the previous one")
             share, est = runtime.step(held.meas)
-            shares.append(share)
+            sent = runtime.outgoing(share)
+            if sent is not None:
+                shares.append(sent)
             final[i] = est
             if windows is not None and truth is not None:
                 windows[i].add(t, estimate_errors(est, truth, index[i]))
