@@ -90,7 +90,9 @@ def test_up_end_to_end_and_replay_of_the_recording(tmp_path: Path) -> None:
         assert peak["omega"] < 0.01, (a, peak)
         assert entry["restarts"] == 0 and entry["latency_ms"]["p99"] is not None
     assert set(s["links"]) == {"1->2", "2->1", "2->3", "3->2", "3->4", "4->3"}
-    assert all(link["sent"] > 4000 for link in s["links"].values())
+    # One share per batch of ticks on every link, 10 s at 500 Hz
+    per_batch = s["ticks"] / s["config"]["batch_ticks"]
+    assert s["ticks"] > 4000 and all(link["sent"] > 0.8 * per_batch for link in s["links"].values())
     assert not children_of(ns)
 
     # The recording: every key, the configuration in the metadata; replay it offline.
