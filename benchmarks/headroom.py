@@ -1,6 +1,6 @@
 """The live system with headroom (issue 12's scenarios), one `agents up` run per case.
 
-    python benchmarks/headroom.py [--only line4-busy1] [--duration-scale 1.0]
+    python benchmarks/headroom.py [--only line4-busy1] [--duration-scale 1.0] [--batch B]
 
 Cases: line4 60 s with `--record` beside one busy loop (`python -c 'while 1: pass'`: half of a
 2-core machine), line:8 40 s on the whole machine, ring:16 30 s, line4 60 s beside three busy
@@ -36,13 +36,15 @@ TOP_BIN_MS = 50.0  # the latency histogram's last bin: a p99 there means "50 ms 
 
 
 def run_case(name: str, topology: str, duration: float, busy: int, record: bool,
-             scratch: Path) -> dict:
+             scratch: Path, batch: int | None = None) -> dict:
     summary = scratch / f"{name}.json"
     cmd = [sys.executable, "-m", "agents", "up", "--topology", topology,
            "--duration", f"{duration:g}s", "--summary", str(summary), "--namespace", f"hr{name}",
            "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"]
     if record:
         cmd += ["--record", str(scratch / f"{name}.mcap")]
+    if batch is not None:
+        cmd += ["--batch", str(batch)]
     loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(busy)]
     try:
         subprocess.run(cmd, check=False, capture_output=True, timeout=duration + 240)
@@ -84,7 +86,8 @@ def report(name: str, s: dict, targets_name: str) -> None:
     rig = s.get("rig") or {}
     rig_late = 100.0 * (rig.get("late_ticks") or 0) / max(rig.get("ticks") or 1, 1)
     agent_cpu = [e.get("cpu_s") or 0.0 for e in agents.values()]
-    print(f"\n{name} ({s['config'].get('topology')}, {seconds:.0f} s, {targets_name} targets; "
+    print(f"\n{name} ({s['config'].get('topology')}, {seconds:.0f} s, --batch "
+          f"{s['config'].get('batch_ticks')}, {targets_name} targets; "
           "worst agent's peak error over the last 5 s):")
     print("  " + "; ".join(cells))
     bound = P99_BOUND_MS.get(name)
@@ -104,6 +107,7 @@ def main() -> None:
     ap.add_argument("--only", help="run this case only: " + ", ".join(c[0] for c in CASES))
     ap.add_argument("--duration-scale", type=float, default=1.0,
                     help="multiply every case's duration (shorter trial runs)")
+    ap.add_argument("--batch", type=int, help="ticks per message (default: agents up's)")
     args = ap.parse_args()
     cases = [c for c in CASES if args.only in (None, c[0])]
     if not cases:
@@ -112,7 +116,8 @@ def main() -> None:
         for name, topology, duration, busy, record, targets in cases:
             print(f"running {name}: {topology}, {duration * args.duration_scale:g} s, "
                   f"{busy} busy loop(s){', recording' if record else ''} ...", flush=True)
-            s = run_case(name, topology, duration * args.duration_scale, busy, record, Path(d))
+            s = run_case(name, topology, duration * args.duration_scale, busy, record, Path(d),
+                         args.batch)
             report(name, s, targets)
 
 

@@ -17,7 +17,11 @@ timeout up to whole milliseconds), so a small thread (:class:`hardware.ticker.Pe
 everything else runs on the loop. A tick whose messages leave more than half a period after its
 deadline is counted late; a loop that fell behind catches up tick by tick (k stays consecutive).
 With batches the simulated rig wakes once per batch, at its last tick's deadline, and computes
-the batch's ticks back to back.
+the batch's ticks back to back; there (``--batch`` ≥ 2) the loop's own timer wakes it instead of
+the thread: a batch may leave half a wake-up period late before it counts as late, so epoll's
+millisecond is within the budget, and a thread handing every wake-up over to the loop (its own
+wake-ups, a self-pipe write and read, the interpreter lock passed back and forth) was a tenth of
+the process's CPU at ``--batch 8``.
 
 Stop — on a ``NS/ctl/stop`` message, SIGINT/SIGTERM, a backend failure, or when ``duration_s`` of
 rig time is reached: ``backend.stop(reason)`` first (actuators safe), then a last ``status`` with
@@ -243,9 +247,17 @@ class _Run:
         self.token = declare_alive(session, keys.alive_rig_key(ns))
         self.pending_meas: dict[int, list[dict[str, Any]]] = {a: [] for a in opts.agents}
         self.pending_truth: list[dict[str, Any]] = []
-        self.meas_pubs = {a: Publisher(session, keys.meas_key(ns, a), "meas")
+        # (agent, its pending list) in publishing order, for the per-tick loop; the lists are
+        # only ever cleared in place, so these stay the very lists of pending_meas.
+        self._meas_slots = list(self.pending_meas.items())
+        # The simulated rig's measurements and truth are built here from the floats of our own
+        # simulation, 2 500 messages a second: receivers validate them (as the agents' shares),
+        # the encoder need not — that was half of their encoding. The real rig's values come
+        # from devices and stay checked before they leave.
+        checked = opts.rig != "sim"
+        self.meas_pubs = {a: Publisher(session, keys.meas_key(ns, a), "meas", validate=checked)
                           for a in opts.agents}
-        self.truth_pub = Publisher(session, keys.truth_key(ns), "truth")
+        self.truth_pub = Publisher(session, keys.truth_key(ns), "truth", validate=checked)
         self.status_pub = Publisher(session, keys.status_key(ns), "status")
         self.stop_pub = Publisher(session, keys.stop_key(ns), "stop")
         self.subs = [subscribe_to_queue(session, keys.stop_key(ns), self.loop, self._on_stop),
@@ -362,17 +374,30 @@ class _Run:
         # The simulated rig has no devices to serve between batches: it wakes once per batch
         # and computes its ticks back to back (their messages go out together anyway).
         wake = self.wake_every
-        ticker = PeriodicThread(period * wake, t0 + (wake - 1) * period, self._wake_from_thread,
-                                lead_s=lead, name="hardware-ticker")
-        ticker.start()
+        ticker: PeriodicThread | None = None
+        timer: asyncio.TimerHandle | None = None
+        if wake == 1:
+            ticker = PeriodicThread(period, t0, self._wake_from_thread, lead_s=lead,
+                                    name="hardware-ticker")
+            ticker.start()
+        monotonic, wake_event = time.monotonic, self.wake
         k = 0
         try:
             while self.stop_reason is None:
-                await self.wake.wait()
-                self.wake.clear()
+                if ticker is None:
+                    # Wake at the deadline of the last tick of k's batch, as the thread would
+                    # (after a stall, k having caught up: the next batch still ahead), taken
+                    # over to the loop's clock.
+                    if timer is not None:
+                        timer.cancel()
+                    last = k - k % wake + wake - 1
+                    timer = self.loop.call_later(t0 + last * period - lead - monotonic(),
+                                                 wake_event.set)
+                await wake_event.wait()
+                wake_event.clear()
                 while self.stop_reason is None:
                     deadline = t0 + k * period
-                    if time.monotonic() < deadline - lead:
+                    if monotonic() < deadline - lead:
                         break
                     await self._tick(k, k * period, deadline)
                     k += 1
@@ -380,7 +405,10 @@ class _Run:
                         self.duration_reached = True
                         self.request_stop(DURATION_REACHED)
         finally:
-            ticker.stop()
+            if ticker is not None:
+                ticker.stop()
+            if timer is not None:
+                timer.cancel()
 
     def _current_commands(self, k: int) -> dict[int, Command]:
         """Each agent's newest command; one computed more than COMMAND_TIMEOUT_S of rig time ago
@@ -405,14 +433,15 @@ class _Run:
             self.failed = True
             self.request_stop(f"rig failure: {' '.join(str(exc).split()) or type(exc).__name__}")
             return
-        pending = self.pending_meas
-        for agent in self.meas_pubs:
-            m = rig_tick.meas.get(agent)
+        meas = rig_tick.meas
+        for agent, pending in self._meas_slots:
+            m = meas.get(agent)
             if m is None:
                 self.publish_errors.add("meas: missing from the rig tick", str(agent))
                 continue
-            pending[agent].append({"v": 1, "k": k, "t": t, "f": [m.f[0], m.f[1]],
-                                   "vel": [m.vel[0], m.vel[1]], "tau": m.tau})
+            f, vel = m.f, m.vel
+            pending.append({"v": 1, "k": k, "t": t, "f": [f[0], f[1]], "vel": [vel[0], vel[1]],
+                            "tau": m.tau})
         if k % self.opts.batch_ticks == self.opts.batch_ticks - 1:
             self.publish_measurements()
             self.publish_truth()
