@@ -442,11 +442,11 @@ class _Run:
             f, vel = m.f, m.vel
             pending.append({"v": 1, "k": k, "t": t, "f": [f[0], f[1]], "vel": [vel[0], vel[1]],
                             "tau": m.tau})
+        if rig_tick.truth is not None:
+            self.pending_truth.append({"v": 1, "k": k, "t": t, **rig_tick.truth})
         if k % self.opts.batch_ticks == self.opts.batch_ticks - 1:
             self.publish_measurements()
             self.publish_truth()
-        if rig_tick.truth is not None:
-            self.pending_truth.append({"v": 1, "k": k, "t": t, **rig_tick.truth})
         self.last_k, self.last_t = k, t
         self.last_status = rig_tick.status
         fault = rig_tick.status.get("fault")

@@ -120,6 +120,11 @@ async def test_batches_wake_on_the_loop_without_a_ticker_thread(router_endpoint,
     await asyncio.sleep(0.3)
     assert tickers == (1 if thread else 0)
     assert_every_tick(seen, 100)
+    # A tick's truth goes out in the same sample as its measurements, batch for batch.
+    samples = {kind: [[m["k"] for m in codec.decode_batch(kind, p)] for p in seen.raw[key]]
+               for kind, key in (("meas", keys.meas_key(ns, 1)), ("truth", keys.truth_key(ns)))}
+    assert samples["truth"] == samples["meas"]
+    assert all(len(ks) == batch for ks in samples["meas"])
     final = seen.status[-1]
     assert final["state"] == "stopped" and final["ticks"] == 100
 
