@@ -3,7 +3,7 @@ steers it along a trajectory, offline on the simulated rig (agents.runtime.close
 `agents up --control` runs live), on its own estimates and, for comparison, with the oracle
 (the same law on the truth). RMS |v_C − v_C^d| and |ω − ω^d| over the last 30 s of 100 s.
 
-    python benchmarks/closed_loop.py [--duration 100] [--only line4] [--seeds 5]
+    python benchmarks/closed_loop.py [--duration 100] [--only line4] [--seeds 5] [--batch B]
 
 `--seeds N` runs the ROSPO case (mocap noise, network faults) over rig seeds 1..N, the network's
 fault seed 2 + the rig's (seed 1 is the README's run), to show how much of a result is the noise
@@ -36,7 +36,8 @@ CASES = [
 ]
 
 
-def run(case: tuple, oracle: bool, duration: float, rig_seed: int = 1) -> tuple[dict, float]:
+def run(case: tuple, oracle: bool, duration: float, rig_seed: int = 1,
+        batch: int | None = None) -> tuple[dict, float]:
     topology, profile, _, faults, seed = case
     topo = load_topology(topology)
     params = LoadParams.random(seed, topo.n) if seed is not None else None
@@ -44,7 +45,8 @@ def run(case: tuple, oracle: bool, duration: float, rig_seed: int = 1) -> tuple[
     result = run_closed_loop(topo, preset("default").with_rate(500.0),
                              ControlOptions(trajectory=CIRCLE, oracle=oracle),
                              duration_s=duration, profile=profile, params=params, seed=rig_seed,
-                             plan=FaultPlan(default=faults, seed=rig_seed + 2), window_s=30.0)
+                             plan=FaultPlan(default=faults, seed=rig_seed + 2), window_s=30.0,
+                             **({} if batch is None else {"batch_ticks": batch}))
     return result.tracking, time.perf_counter() - start
 
 
@@ -58,6 +60,7 @@ def main() -> None:
     parser.add_argument("--only", help="run the cases of this topology only")
     parser.add_argument("--seeds", type=int, default=1,
                         help="run the ROSPO case over rig seeds 1..N (mocap noise, faults)")
+    parser.add_argument("--batch", type=int, help="ticks per message (default: agents up's)")
     args = parser.parse_args()
     if args.seeds < 1:
         parser.error("--seeds must be at least 1")
@@ -66,8 +69,10 @@ def main() -> None:
             for oracle in (False, True)]
     with ProcessPoolExecutor(max_workers=2) as pool:
         results = list(pool.map(run, [j[0] for j in jobs], [j[1] for j in jobs],
-                                [args.duration] * len(jobs), [j[2] for j in jobs]))
-    print(f"trajectory {CIRCLE}, {args.duration:g} s, RMS over the last 30 s")
+                                [args.duration] * len(jobs), [j[2] for j in jobs],
+                                [args.batch] * len(jobs)))
+    batch = "agents up's default" if args.batch is None else args.batch
+    print(f"trajectory {CIRCLE}, {args.duration:g} s, --batch {batch}, RMS over the last 30 s")
     print("| topology | rig (seed) | network | law on | switched at s | v mm/s | ω mrad/s | "
           "saturated | wall s |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -50,6 +50,8 @@ from typing import Any
 
 import pytest
 
+from agents.runtime.agent_runtime import LIVE_BATCH_TICKS
+
 pytestmark = pytest.mark.slow
 
 HOSTS = {"odroid": "10.47.0.1", "lab1": "10.47.0.2", "lab2": "10.47.0.3"}
@@ -654,7 +656,8 @@ def test_split_up_over_two_supervisors_and_watch_on_loopback(tmp_path: Path) -> 
     assert {f"{ns}/rig/meas/1", f"{ns}/rig/truth", f"{ns}/rig/status", f"{ns}/ctl/stop",
             *(f"{ns}/agent/{a}/estimate" for a in (1, 2, 3, 4))} <= topics, topics
     config = read_config(tmp_path / "run.mcap")
-    assert config["batch_ticks"] == "4" and config["recorded_by"] == "agents watch", config
+    assert config["batch_ticks"] == str(LIVE_BATCH_TICKS), config  # the truth's batches said so
+    assert config["recorded_by"] == "agents watch", config
     assert "rospo.summary" in read_metadata(tmp_path / "run.mcap")
     replayed = subprocess.run([sys.executable, *_agents("replay", str(tmp_path / "run.mcap"))],
                               capture_output=True, text=True, timeout=120)

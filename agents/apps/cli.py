@@ -16,6 +16,7 @@ from agents.apps import cli_options as opt
 from agents.apps.console import err_console, estimates_table, progress_bar
 from agents.control.law import ControlGains
 from agents.estimator import EstimatorConfig
+from agents.runtime.agent_runtime import LIVE_BATCH_TICKS
 from agents.runtime.control_link import ControlOptions
 
 log = logging.getLogger(__name__)
@@ -336,7 +337,7 @@ def _control_options(control: bool, trajectory: str, oracle: bool, k_v: float, k
 @app.command()
 def up(
     topology: opt.TopologyOpt = "line4",
-    batch: BatchOpt = 4,
+    batch: BatchOpt = LIVE_BATCH_TICKS,
     require_on_time: Annotated[bool, typer.Option(
         "--require-on-time", help="Exit with status 1 when the machine did not keep up (more "
         "than 5 % of a process's ticks late; the summary's 'overloaded' says which).")] = False,

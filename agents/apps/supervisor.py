@@ -39,6 +39,7 @@ from agents.apps.console import err_console
 from agents.apps.live_table import live_table, tracking_line
 from agents.formats.run_state import RunState
 from agents.formats.summary import overload, write_summary
+from agents.runtime.agent_runtime import LIVE_BATCH_TICKS
 from agents.runtime.control_link import ControlOptions
 from hardware.processes import ManagedProcess, cli_argv, describe_exit, stop_all
 from topologies import Topology
@@ -93,7 +94,7 @@ class UpOptions:
     listen: str = "tcp/127.0.0.1:7447"
     logs: Path | None = None
     startup_timeout_s: float = 60.0
-    batch_ticks: int = 4
+    batch_ticks: int = LIVE_BATCH_TICKS
     require_on_time: bool = False
     # Split runs: the processes this machine starts, "hardware" and agent ids as text (None:
     # all of them, the whole run on one machine). See the module docstring.

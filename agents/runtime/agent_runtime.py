@@ -42,6 +42,12 @@ from transport.link_model import LinkStats
 
 log = logging.getLogger(__name__)
 
+LIVE_BATCH_TICKS = 8
+"""The live system's ticks per message by default (`agents up --batch`, and its offline closed
+loop): one sample per agent every 16 ms at 500 Hz. Beside a busy loop on a 2-core machine, line4
+with recording kept every target at 8 (latency p99 9 ms) and not at 4 (p99 past 50 ms, the rig
+11 % late), for a quarter less CPU (README, "Live")."""
+
 MAX_PAST = 63
 """At most this many earlier ticks ride on one share (batches are at most 64 ticks)."""
 
