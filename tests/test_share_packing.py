@@ -18,7 +18,7 @@ from agents.estimator import preset
 from agents.estimator.ledger import Ledger, Record
 from agents.estimator.messages import Estimate, Measurement, Share
 from agents.formats.wire import estimate_to_wire, share_from_wire, share_to_wire
-from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
+from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions, live_batch_ticks
 from agents.runtime.replay import replay
 from agents.runtime.simulate import simulate_load
 from hardware.sim.load import LoadParams
@@ -169,3 +169,7 @@ def test_agents_of_different_windows_take_each_others_records() -> None:
     assert len(large.latest[2].sums) == 13 and len(small.latest[1].sums) == 4
     too_long = Record(3, 100, 0, ((1.0, 0.0, 0.0),) * 65, True, {})
     assert not small.merge((too_long,)) and small.rejected == 1
+
+
+def test_agents_up_batches_grow_with_the_team() -> None:
+    assert [live_batch_ticks(n) for n in (2, 4, 5, 8, 16, 40)] == [8, 8, 10, 16, 32, 64]

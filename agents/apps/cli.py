@@ -16,7 +16,7 @@ from agents.apps import cli_options as opt
 from agents.apps.console import err_console, estimates_table, progress_bar
 from agents.control.law import ControlGains
 from agents.estimator import EstimatorConfig
-from agents.runtime.agent_runtime import LIVE_BATCH_TICKS
+from agents.runtime.agent_runtime import live_batch_ticks
 from agents.runtime.control_link import ControlOptions
 
 log = logging.getLogger(__name__)
@@ -337,7 +337,12 @@ def _control_options(control: bool, trajectory: str, oracle: bool, k_v: float, k
 @app.command()
 def up(
     topology: opt.TopologyOpt = "line4",
-    batch: BatchOpt = LIVE_BATCH_TICKS,
+    batch: Annotated[int | None, typer.Option(
+        "--batch", min=1, max=64, help="Ticks per message: the rig sends each agent's measurements "
+        "B ticks at a time and the agents answer with one share message per batch (fewer wake-ups "
+        "and messages, a quarter less CPU at 8 than at 4; a share is seen from the next batch on). "
+        "Default: 8, or 2 per agent for teams of more than 4 (ring:16: 32).",
+        show_default=False)] = None,
     require_on_time: Annotated[bool, typer.Option(
         "--require-on-time", help="Exit with status 1 when the machine did not keep up (more "
         "than 5 % of a process's ticks late; the summary's 'overloaded' says which).")] = False,
@@ -423,6 +428,8 @@ def up(
     if listen is None:
         listen = "tls/localhost:7447" if secure is not None else "tcp/127.0.0.1:7447"
     control_opts = _control_options(control, trajectory, control_oracle, k_v, k_omega, cfg, rig)
+    if batch is None:
+        batch = live_batch_ticks(topo.n)
     code = run_up(UpOptions(
         topology_spec=topology, topology=topo, plan=plan,
         fault_args=_fault_args(faults, reorder=reorder, **flags)

@@ -45,6 +45,7 @@ from hardware.processes import ManagedProcess, cli_argv, describe_exit, stop_all
 from topologies import Topology
 from transport import codec, keys
 from transport.bridge import Publisher, Received, Subscription, subscribe_to_queue, watch_alive
+from transport.codec import MAX_BATCH
 from transport.faults import FaultPlan
 from transport.polled import PolledSubscription
 from transport.session import (
@@ -487,6 +488,10 @@ class Supervisor:
             lines.append("overloaded (the machine did not keep up; estimates are late): "
                          + "; ".join(self.overloaded)
                          + (" — --require-on-time: exit 1" if self.opts.require_on_time else ""))
+            if self.opts.batch_ticks < MAX_BATCH:
+                # Most of an agent's CPU is per message, not per tick (README, "Live").
+                lines.append(f"  a larger --batch (this run: {self.opts.batch_ticks}) costs less "
+                             "CPU per tick, for later estimates")
         if self.opts.record:
             lines.append(f"recording: {self.opts.record}")
         if self.opts.summary:

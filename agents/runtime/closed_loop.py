@@ -20,7 +20,7 @@ from agents.control.controller import CONTROL
 from agents.control.trajectory import parse_trajectory
 from agents.estimator import EstimatorConfig
 from agents.estimator.messages import Estimate, Measurement, Share
-from agents.runtime.agent_runtime import LIVE_BATCH_TICKS, AgentRuntime, RuntimeOptions
+from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions, live_batch_ticks
 from agents.runtime.control_link import ControlLink, ControlOptions
 from agents.runtime.tracking import TrackingScore
 from hardware.backend import ForceCommand
@@ -48,7 +48,7 @@ class ClosedLoopResult:
 
 def run_closed_loop(topo: Topology, config: EstimatorConfig, control: ControlOptions, *,
                     duration_s: float, profile: str = "ideal", rate_hz: float = 500.0,
-                    batch_ticks: int = LIVE_BATCH_TICKS, plan: FaultPlan | None = None, seed: int = 1,
+                    batch_ticks: int | None = None, plan: FaultPlan | None = None, seed: int = 1,
                     params: LoadParams | None = None, command_delay_ticks: int = 1,
                     window_s: float = 20.0, trace_every: int = 50,
                     on_tick: Callable[[int, int], None] | None = None) -> ClosedLoopResult:
@@ -57,6 +57,8 @@ def run_closed_loop(topo: Topology, config: EstimatorConfig, control: ControlOpt
     if command_delay_ticks < 1:
         raise ValueError("commands take at least one tick to reach the rig")
     rig = SimRig(topo.agents, profile, rate_hz=rate_hz, seed=seed, params=params)
+    if batch_ticks is None:
+        batch_ticks = live_batch_ticks(topo.n)  # as `agents up --control` would
     options = RuntimeOptions(batch_ticks=batch_ticks)
     trajectory = parse_trajectory(control.trajectory)
     runtimes: dict[int, AgentRuntime] = {}
