@@ -11,6 +11,7 @@ import importlib.util
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections import defaultdict
@@ -21,7 +22,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from hardware.process import EXIT_BAD_OPTIONS, HardwareOptions, main
+from hardware.process import EXIT_BAD_OPTIONS, HardwareOptions, main, run_hardware
 from transport import codec, keys
 from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
 from transport.session import (
@@ -59,20 +60,23 @@ def children() -> Iterator[list[subprocess.Popen]]:
 
 
 class Collector:
-    """Everything published under the namespace, decoded, by (kind, agent id)."""
+    """Everything published under the namespace, decoded, by (kind, agent id); and the ticks of
+    each sample (several in a batch)."""
 
     def __init__(self, session: zenoh.Session, ns: str) -> None:
         self.ns = ns
         self.msgs: dict[tuple[str, int | None], list[dict[str, Any]]] = defaultdict(list)
+        self.samples: dict[tuple[str, int | None], list[list[int]]] = defaultdict(list)  # ticks
         self.rejects = codec.RejectCounter("test input")  # e.g. the garbage the test sends
         self.sub = subscribe_to_queue(session, keys.all_keys_wildcard(ns), asyncio.get_running_loop(),
                                       self._on)
 
     def _on(self, item: Received) -> None:
         kind, agent = keys.parse_key(self.ns, item.key)
-        msg = codec.decode_or_count(kind, item.payload, self.rejects)
-        if msg is not None:
-            self.msgs[(kind, agent)].append(msg)
+        msgs = codec.decode_batch_or_count(kind, item.payload, self.rejects)
+        self.msgs[(kind, agent)].extend(msgs)
+        if msgs:
+            self.samples[(kind, agent)].append([m.get("k") for m in msgs])
 
     def __getitem__(self, key: tuple[str, int | None]) -> list[dict[str, Any]]:
         return self.msgs[key]
@@ -254,6 +258,48 @@ async def test_missing_agents_end_with_one_error_line_and_status_3(router_endpoi
 
 
 # --- user errors, in-process ------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("batch, thread", [(1, True), (4, False)])
+async def test_batches_wake_on_the_loop_without_a_ticker_thread(router_endpoint, peer, ns, batch,
+                                                                thread):
+    """At --batch 1 a thread wakes the simulated rig's loop for every tick (µs resolution); with
+    batches the loop's own timer does, once per batch (a thread handing every wake-up over was a
+    tenth of the process's CPU at --batch 8). Every tick still goes out, and a tick's truth in the
+    same sample as its measurements."""
+    seen = Collector(peer, ns)
+    await asyncio.sleep(0.2)
+    opts = HardwareOptions(namespace=ns, connect=(router_endpoint,), rate_hz=RATE_HZ,
+                           agents=(1, 2, 3), wait_for_agents=False, batch_ticks=batch,
+                           duration_s=100 / RATE_HZ)
+    run = asyncio.create_task(run_hardware(opts))
+    tickers = 0
+    while not run.done():
+        tickers = max(tickers, sum(t.name == "hardware-ticker" for t in threading.enumerate()))
+        await asyncio.sleep(0.005)
+    assert await run == 0
+    await asyncio.sleep(0.3)
+    assert tickers == (1 if thread else 0)
+    assert assert_every_tick(seen, (1, 2, 3)) == 100
+    assert seen.samples["truth", None] == seen.samples["meas", 1]
+    assert all(len(ks) == batch for ks in seen.samples["meas", 1])
+    assert seen["status", None][-1]["ticks"] == 100
+
+
+@pytest.mark.slow
+async def test_a_stop_message_ends_a_batched_run_with_its_last_ticks_sent(router_endpoint, peer,
+                                                                           ns, children):
+    seen = Collector(peer, ns)
+    child = start(children, router_endpoint, ns, batch_ticks=8, wait_for_agents=False)
+    await wait_until(lambda: len(seen.samples["meas", 1]) >= 10, "measurements")
+    with Publisher(peer, keys.stop_key(ns), "stop") as stop:
+        stop.put({"reason": "test says stop"})
+        code, err = await wait_exit(child)
+    assert code == 0, err
+    final = seen["status", None][-1]
+    assert final["state"] == "stopped" and final["reason"] == "test says stop"
+    assert assert_every_tick(seen, (1, 2, 3)) == final["ticks"]  # the cut-short batch went too
 
 
 @pytest.mark.parametrize("options, words", [
