@@ -35,18 +35,22 @@ from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Measurement, Share
 from agents.runtime.control_link import ControlLink
 from agents.runtime.latency import LatencyHistogram
-from transport.codec import RejectCounter
+from transport.codec import MAX_BATCH, RejectCounter
 from transport.delivery import DeliveryQueue
 from transport.faults import FaultChange, FaultPlan
 from transport.link_model import LinkStats
 
 log = logging.getLogger(__name__)
 
+MAX_PAST = MAX_BATCH - 1
+"""At most this many earlier ticks ride on one share (a batch is at most MAX_BATCH ticks)."""
+
 LIVE_BATCH_TICKS = 8
 """The live system's fewest ticks per message by default (`live_batch_ticks`): one sample per agent
 every 16 ms at 500 Hz. Beside a busy loop on a 2-core machine, line4 with recording kept every
 target at 8 (latency p99 9 – 12 ms, nothing overloaded) and not at 4 (p99 past 50 ms, the rig
-11 % late), for a quarter less CPU (README, "Live")."""
+11 % late) in one sitting, for a quarter less CPU; on a slower day 8 missed the latency too
+(README, "Live")."""
 
 
 def live_batch_ticks(n_agents: int) -> int:
@@ -54,13 +58,10 @@ def live_batch_ticks(n_agents: int) -> int:
     2 per agent for more than 4 (at most 64), so that a machine running the whole team handles
     about as many messages a second as with line4. Most of an agent's CPU goes per message, not
     per tick: ring:16 at 8 wanted 2.4 cores of 2 and its estimates diverged (ω 0.8 rad/s off);
-    at 32 it stayed within the noisy-sensor targets. The team's size, not the agents a machine
-    runs, so that every host of a split run picks the same."""
-    return min(MAX_PAST + 1, max(LIVE_BATCH_TICKS, 2 * n_agents))
-
-
-MAX_PAST = 63
-"""At most this many earlier ticks ride on one share (batches are at most 64 ticks)."""
+    at 32 it stayed within the noisy-sensor targets, or on a slower day missed only ω's. The
+    team's size, not the agents a machine runs, so that every host of a split run picks the
+    same."""
+    return min(MAX_BATCH, max(LIVE_BATCH_TICKS, 2 * n_agents))
 
 
 @dataclass
