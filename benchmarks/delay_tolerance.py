@@ -1,7 +1,10 @@
 """Accuracy through a faulty network (the README's delay table): offline replay of simulated runs,
 worst agent over the last 5 s of 60 s (maximum without noise, RMS with σ_v = 5 mm/s).
 
-    python benchmarks/delay_tolerance.py [--estimator default|thesis]
+    python benchmarks/delay_tolerance.py [--estimator default|thesis] [--batch B]
+
+`--batch B`: messages of B ticks, as `agents up --batch B` sends them (one share per batch: a lost
+message loses the batch). Default 1, the README's delay table.
 
 Uses both cores; a few minutes.
 """
@@ -37,22 +40,24 @@ CASES = [
 ]
 
 
-def run(case: tuple, estimator: str) -> dict[str, float]:
+def run(case: tuple, estimator: str, batch: int = 1) -> dict[str, float]:
     topology, load, noise, _, faults, partition = case
     parts = ()
     if partition is not None:
         at, until, cut = partition
         parts = (Partition(at=at, until=until, cut=frozenset(frozenset(c) for c in cut)),)
     plan = FaultPlan(default=faults, partitions=parts, seed=3)
-    return run_case(topology, load, noise, estimator, plan=plan)
+    return run_case(topology, load, noise, estimator, plan=plan, batch_ticks=batch)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--estimator", default="default")
+    parser.add_argument("--batch", type=int, default=1, help="ticks per message (default 1)")
     args = parser.parse_args()
     with ProcessPoolExecutor(max_workers=2) as pool:
-        results = list(pool.map(run, CASES, [args.estimator] * len(CASES)))
+        results = list(pool.map(run, CASES, [args.estimator] * len(CASES),
+                                [args.batch] * len(CASES)))
     head = " | ".join(f"{name} {unit}" for name, _, unit in UNITS.values())
     print(f"| case | noise | network | {head} |")
     print("|" + "---|" * (3 + len(UNITS)))

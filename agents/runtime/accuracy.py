@@ -42,13 +42,13 @@ UNITS = {"omega": ("ω", 1e3, "mrad/s"), "z": ("z_i", 1e3, "mm"), "z_c": ("z_C",
 
 def run_case(topology: str, load: str | int, noise: float, preset: str = "default",
              duration_s: float = 60.0, seed: int = 7, plan: FaultPlan | None = None,
-             window_s: float = 5.0) -> dict[str, float]:
+             window_s: float = 5.0, batch_ticks: int = 1) -> dict[str, float]:
     """Worst agent's error per quantity over the last `window_s` s, through the network `plan`
-    (ideal by default)."""
+    (ideal by default), with messages of `batch_ticks` ticks (as `agents up --batch`)."""
     topo, params = case_params(topology, load)
     run = simulate_load(params, topo.agents, duration_s=duration_s, rate_hz=500.0,  # type: ignore[attr-defined]
                         vel_noise_std=noise, seed=seed)
     result = replay(run.ticks, topo, get_preset(preset), plan=plan, truths=run.truths,  # type: ignore[arg-type]
-                    window_s=window_s)
+                    window_s=window_s, batch_ticks=batch_ticks)
     assert result.windows is not None
     return worst(result.windows.values(), "max" if noise == 0 else "rms")
