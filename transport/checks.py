@@ -42,23 +42,29 @@ def is_vec2(x: Any) -> bool:
     return False
 
 
+def _as_list(x: Any) -> list[Any] | None:
+    """``x`` as a list if it is a list or a tuple (rare: a local message; a loop over a list
+    compiles to indexing), else None."""
+    if type(x) is list:
+        return x
+    return list(x) if type(x) is tuple else None
+
+
 def is_vec2_list(x: Any) -> bool:
-    if type(x) is tuple:
-        x = list(x)  # rare (a local message); a loop over a list compiles to indexing
-    if type(x) is not list:
+    items = _as_list(x)
+    if items is None:
         return False
-    for item in x:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
+    for item in items:  # noqa: SIM110 - a plain loop is cheaper than all() over a generator
         if not is_vec2(item):
             return False
     return True
 
 
 def is_float_list(x: Any) -> bool:
-    if type(x) is tuple:
-        x = list(x)  # rare (a local message); a loop over a list compiles to indexing
-    if type(x) is not list:
+    items = _as_list(x)
+    if items is None:
         return False
-    for item in x:
+    for item in items:
         if type(item) is float:
             if item - item != 0.0:  # NaN or +-inf
                 return False
@@ -127,20 +133,19 @@ def is_records(x: Any) -> bool:
 
 
 MAX_PAST: Final = 63
-"""Earlier ticks one share may carry (`share.past`): a batch is at most 64 ticks."""
+"""Earlier ticks one share may carry (`share.past`): a batch is at most codec.MAX_BATCH = 64 ticks
+(codec checks the two agree)."""
 
 
 def is_tick_vels(x: Any) -> bool:
-    if type(x) is tuple:
-        x = list(x)  # rare (a local message); a loop over a list compiles to indexing
-    if type(x) is not list or len(x) > MAX_PAST:
+    items = _as_list(x)
+    if items is None or len(items) > MAX_PAST:
         return False
-    for item in x:
-        if type(item) is tuple:
-            item = list(item)
-        if type(item) is not list or len(item) != 3:
+    for item in items:
+        entry = _as_list(item)
+        if entry is None or len(entry) != 3:
             return False
-        k, vx, vy = item
+        k, vx, vy = entry
         if not ((type(k) is int or is_int(k)) and k >= 0 and num(vx) and num(vy)):
             return False
     return True

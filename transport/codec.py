@@ -39,7 +39,7 @@ from typing import Any, Final
 
 import msgpack
 
-from transport import validators
+from transport import checks, validators
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +48,7 @@ SCHEMA_VERSION: Final = 1
 BATCH_VERSION: Final = 2
 BATCH_KINDS = frozenset({"meas", "share", "truth", "estimate"})
 MAX_BATCH: Final = 64
+assert checks.MAX_PAST == MAX_BATCH - 1  # a share's `past`: the earlier ticks of one batch
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
 
 
@@ -110,7 +111,7 @@ TYPES: dict[str, str] = {
     "id_map_float": "map agent id -> float or null",
     "aux_map": "map str -> float or list of floats",
     "records": "list of ledger records [origin, block, epoch, ready, sums, edges]",
-    "tick_vels": "list of at most 63 [tick, v_x, v_y]",
+    "tick_vels": f"list of at most {checks.MAX_PAST} [tick, v_x, v_y]",
     "nested": "map of numbers, strings, bools, lists and maps",
 }
 
@@ -469,7 +470,7 @@ _JSON_TYPES: dict[str, dict[str, Any]] = {
         "items": {"type": "array", "minItems": 6, "maxItems": 6},
     },
     "tick_vels": {
-        "type": "array", "maxItems": 63,
+        "type": "array", "maxItems": checks.MAX_PAST,
         "items": {"type": "array", "prefixItems": [{"type": "integer", "minimum": 0}, _NUMBER, _NUMBER],
                   "minItems": 3, "maxItems": 3},
     },

@@ -65,7 +65,7 @@ def record_from_wire(item: list[Any]) -> Record:
 def share_from_wire(sender: int, msg: Mapping[str, Any],
                     known: Mapping[int, Record] | None = None) -> Share:
     """The inverse of `share_to_wire`. The codec has validated the types (numbers are finite,
-    vectors have two), so this only reshapes; it runs twice per tick per neighbour pair.
+    vectors have two), so this only reshapes; it runs once per batch per neighbour pair.
 
     `known`: the receiver's newest record per origin (`Ledger.latest`). A relayed record equal
     to it (same origin, epoch and block: the origin makes one record per block) is left out, as
@@ -104,12 +104,8 @@ def share_from_wire(sender: int, msg: Mapping[str, Any],
     zij = {int(key): None if z is None else (z[0], z[1]) for key, z in msg["zij"].items()}
     z, vel = msg.get("z"), msg["vel"]
     records = msg.get("ledger")
-    ledger: tuple[Record, ...] = ()
-    if records:
-        if known:
-            ledger = tuple(record_from_wire(item) for item in records if not _is_known(item, known))
-        else:
-            ledger = tuple(record_from_wire(item) for item in records)
+    ledger = tuple(record_from_wire(item) for item in records
+                   if not (known and _is_known(item, known))) if records else ()
     past = msg.get("past")
     return Share(sender, msg["k"], msg["t"], (vel[0], vel[1]), msg["deg"], zij,
                  None if z is None else (z[0], z[1]), tuple(stages), msg.get("omega"),

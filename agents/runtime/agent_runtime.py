@@ -35,15 +35,13 @@ from agents.estimator import AgentEstimator, EstimatorConfig
 from agents.estimator.messages import Estimate, Measurement, Share
 from agents.runtime.control_link import ControlLink
 from agents.runtime.latency import LatencyHistogram
+from transport.checks import MAX_PAST
 from transport.codec import MAX_BATCH, RejectCounter
 from transport.delivery import DeliveryQueue
 from transport.faults import FaultChange, FaultPlan
 from transport.link_model import LinkStats
 
 log = logging.getLogger(__name__)
-
-MAX_PAST = MAX_BATCH - 1
-"""At most this many earlier ticks ride on one share (a batch is at most MAX_BATCH ticks)."""
 
 LIVE_BATCH_TICKS = 8
 """The live system's fewest ticks per message by default (`live_batch_ticks`): one sample per agent
@@ -113,9 +111,6 @@ class AgentRuntime:
         self.control: ControlLink | None = None  # closed loop: set by the driver
         self.command: Command | None = None  # the controller's, for the tick just stepped
         self._pending: deque[Share] = deque()  # this batch's shares before its last tick
-        # The thesis's consensus ("consensus" team) iterates on fluxes a share carries on its
-        # own tick only: it gets every tick's share.
-        self._pack = config.team == "ledger"
 
     # -- events ---------------------------------------------------------------------------------
     def measurement(self, meas: Measurement, now: float, extra: Any = None) -> None:
@@ -235,7 +230,9 @@ class AgentRuntime:
         With the "consensus" team every share goes out.
         A batch whose last tick never came (a tick the rig dropped) rides with the next one."""
         b = self.options.batch_ticks
-        if b == 1 or not self._pack:
+        # The thesis's consensus (no ledger) iterates on fluxes a share carries on its own tick
+        # only: it gets every tick's share.
+        if b == 1 or self.estimator.ledger is None:
             return share
         pending = self._pending
         if share.k % b != b - 1:
