@@ -64,6 +64,7 @@ from hardware.backend import (
     RigTick,
     command_parts,
 )
+from hardware.batch_growth import BatchGrowth, GrowthOptions
 from hardware.processes import PARENT_ENV, supervisor_gone
 from hardware.ticker import PeriodicThread
 from transport import codec, keys
@@ -105,7 +106,8 @@ class HardwareOptions:
     (apply the agents' commands); wait_for_agents / wait_timeout_s: wait for every agent's
     liveliness token before the first tick, at most this long (s); batch_ticks: measurements
     and truth go out B ticks at a time, one sample per agent (and one of truth) after ticks with
-    k mod B = B-1.
+    k mod B = B-1; grow_batch: double B when the rig or an agent falls behind
+    (hardware.batch_growth), else keep it.
     """
 
     rig: str = "sim"
@@ -123,6 +125,7 @@ class HardwareOptions:
     wait_for_agents: bool = True
     wait_timeout_s: float = 30.0
     batch_ticks: int = 1
+    grow_batch: bool = True
 
     def validate(self) -> None:
         """Raise :class:`HardwareError` naming the first option that cannot work."""
@@ -173,11 +176,13 @@ class TickCounts:
     max_late_s: float = 0.0
     stale_commands: int = 0
 
-    def record(self, late_by_s: float, late_after_s: float) -> None:
+    def record(self, late_by_s: float, late_after_s: float) -> bool:
+        """Count a tick published `late_by_s` after its deadline; whether it was late."""
         self.ticks += 1
-        if late_by_s > late_after_s:
-            self.late += 1
+        late = late_by_s > late_after_s
+        self.late += late
         self.max_late_s = max(self.max_late_s, late_by_s)
+        return late
 
 
 # --- the run ----------------------------------------------------------------------------------------
@@ -221,6 +226,9 @@ class _Run:
         self.backend = backend
         self.loop = asyncio.get_running_loop()
         self.period = 1.0 / opts.rate_hz
+        self.growth = BatchGrowth(opts.batch_ticks, GrowthOptions.at_rate(opts.rate_hz)) \
+            if opts.grow_batch else None
+        self.batch = opts.batch_ticks
         self.wake_every = opts.batch_ticks if opts.rig == "sim" else 1
         self.status_every = max(1, round(opts.rate_hz / STATUS_RATE_HZ))
         self.n_ticks = (max(1, round(opts.duration_s * opts.rate_hz))
@@ -265,6 +273,9 @@ class _Run:
         if opts.control:
             self.subs.append(subscribe_to_queue(session, keys.command_wildcard(ns), self.loop,
                                                 self._on_command))
+        if self.growth is not None:
+            self.subs.append(subscribe_to_queue(session, keys.load_wildcard(ns), self.loop,
+                                                self._on_load))
 
     # --- inputs (loop thread, handed off by transport.bridge) ------------------------------------
 
@@ -302,6 +313,19 @@ class _Run:
             return
         self.commands[agent] = ForceCommand(f, w)
         self.command_k[agent] = msg["k"]
+
+    def _on_load(self, item: Received) -> None:
+        """An agent fell behind: larger batches from the next aligned tick on."""
+        try:
+            kind, agent = keys.parse_key(self.opts.namespace, item.key)
+        except keys.KeyExprError:
+            kind, agent = "", None
+        if kind != "load" or agent not in self.meas_pubs:
+            self.rejects.add("load: unknown agent", item.key)
+            return
+        msg = codec.decode_or_count("load", item.payload, self.rejects, item.key)
+        if msg is not None and self.growth is not None:
+            self.growth.agent_load(self.last_k, agent, msg["late"], msg["b"])
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -390,6 +414,7 @@ class _Run:
                     # over to the loop's clock.
                     if timer is not None:
                         timer.cancel()
+                    wake = self._batch_at(k)
                     last = k - k % wake + wake - 1
                     timer = self.loop.call_later(t0 + last * period - lead - monotonic(),
                                                  wake_event.set)
@@ -434,6 +459,7 @@ class _Run:
             self.request_stop(f"rig failure: {' '.join(str(exc).split()) or type(exc).__name__}")
             return
         meas = rig_tick.meas
+        b = self._batch_at(k)
         for agent, pending in self._meas_slots:
             m = meas.get(agent)
             if m is None:
@@ -441,10 +467,10 @@ class _Run:
                 continue
             f, vel = m.f, m.vel
             pending.append({"v": 1, "k": k, "t": t, "f": [f[0], f[1]], "vel": [vel[0], vel[1]],
-                            "tau": m.tau})
+                            "tau": m.tau, "b": b})
         if rig_tick.truth is not None:
             self.pending_truth.append({"v": 1, "k": k, "t": t, **rig_tick.truth})
-        if k % self.opts.batch_ticks == self.opts.batch_ticks - 1:
+        if k % b == b - 1:
             self.publish_measurements()
             self.publish_truth()
         self.last_k, self.last_t = k, t
@@ -453,7 +479,10 @@ class _Run:
         # Late: published more than half a wake-up period (one tick, or a batch for the
         # simulated rig, whose ticks are computed back to back) after its wake-up's deadline.
         wake_deadline = deadline + (self.wake_every - 1 - k % self.wake_every) * self.period
-        self.counts.record(time.monotonic() - wake_deadline, 0.5 * self.period * self.wake_every)
+        late = self.counts.record(time.monotonic() - wake_deadline,
+                                  0.5 * self.period * self.wake_every)
+        if self.growth is not None:
+            self.growth.tick_done(k, late)
         if k % self.status_every == 0:
             self.publish_status("running")
         if fault is not None and not self.failed:
@@ -461,6 +490,15 @@ class _Run:
             # the run.
             self.failed = True
             self.request_stop(f"rig fault: {fault}")
+
+    def _batch_at(self, k: int) -> int:
+        """Tick k's batch (`hardware.batch_growth`); the simulated rig wakes once per batch."""
+        if self.growth is None:
+            return self.batch
+        b = self.batch = self.growth.batch_for(k)
+        if self.wake_every > 1:  # the simulated rig on its loop's timer (tick_loop)
+            self.wake_every = b
+        return b
 
     def publish_measurements(self) -> None:
         """Send every agent's pending measurements (one sample each), stamped with the wall
@@ -499,8 +537,11 @@ class _Run:
             "rig": self.opts.rig, **status,
             "v": 1, "k": self.last_k, "t": self.last_t,
             "ticks": self.counts.ticks, "late_ticks": self.counts.late, "state": state,
-            "cpu_s": time.process_time(),
+            "cpu_s": time.process_time(), "batch": self.batch,
         }
+        if self.growth is not None and self.growth.changes:
+            msg["batch_changes"] = [{"k": k, "batch": b, "why": why}
+                                    for k, b, why in self.growth.changes]
         if reason is not None:
             msg["reason"] = reason
         if self.rejects.total:

@@ -330,3 +330,40 @@ def test_real_rig_configuration_errors_are_one_line(tmp_path, capsys):
         assert "hardware.rospo.rig" in err[0]
     else:
         assert str(config) in err[0]
+
+
+@pytest.mark.slow
+async def test_an_agent_that_falls_behind_gets_larger_batches(router_endpoint, peer, ns,
+                                                               children):
+    """An agent's load report (a second of its ticks mostly late) makes the rig double its batch
+    at the next tick aligned on it, once the start's settling is over; every measurement names
+    its batch, so the agents follow. Bad reports are counted and change nothing."""
+    seen = Collector(peer, ns)
+    child = start(children, router_endpoint, ns, batch_ticks=4, wait_for_agents=False)
+    settled = 2.2 * RATE_HZ  # hardware.batch_growth: nothing judged for 2 s after the start
+    await wait_until(lambda: seen["meas", 1] and seen["meas", 1][-1]["k"] > settled,
+                     "the start's settling")
+    with Publisher(peer, keys.load_key(ns, 2), "load") as load, \
+            Publisher(peer, keys.load_key(ns, 9), "load") as stranger:
+        peer.put(keys.load_key(ns, 2), b"\xc1 not msgpack")
+        stranger.put({"v": 1, "k": 0, "t": 0.0, "late": 0.9, "b": 4})
+        load.put({"v": 1, "k": 0, "t": 0.0, "late": 0.9, "b": 4})
+        await wait_until(lambda: seen["meas", 1][-1].get("b") == 8, "batches of 8")
+    await wait_until(lambda: len(seen.samples["meas", 1]) > 2 + next(
+        i for i, s in enumerate(seen.msgs["meas", 1]) if s["b"] == 8) // 8, "a few of them")
+    with Publisher(peer, keys.stop_key(ns), "stop") as stop:
+        stop.put({"reason": "test says stop"})
+        code, err = await wait_exit(child)
+    assert code == 0, err
+    ticks = assert_every_tick(seen, (1, 2, 3))
+    by_k = {m["k"]: m["b"] for m in seen["meas", 1]}
+    switch = min(k for k, b in by_k.items() if b == 8)
+    assert switch % 8 == 0 and switch > settled
+    assert all(b == (4 if k < switch else 8) for k, b in by_k.items())
+    for sample in seen.samples["meas", 1][:-1]:  # the last one may be cut short by the stop
+        assert len(sample) == by_k[sample[0]] and sample[0] % by_k[sample[0]] == 0
+    final = seen["status", None][-1]
+    assert final["ticks"] == ticks and final["batch"] == 8
+    assert [(c["k"], c["batch"]) for c in final["batch_changes"]] == [(switch, 8)]
+    assert "agent 2: 90 %" in final["batch_changes"][0]["why"]
+    assert sum(final["rejected"].values()) >= 2  # the garbage and the stranger

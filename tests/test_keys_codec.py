@@ -23,6 +23,7 @@ BUILDERS_WITH_ID = [
     (keys.command_key, "agent/{i}/command", "command"),
     (keys.faults_ack_key, "agent/{i}/faults_ack", "faults_ack"),
     (keys.desired_key, "agent/{i}/desired", "desired"),
+    (keys.load_key, "agent/{i}/load", "load"),
     (keys.alive_agent_key, "alive/agent/{i}", "alive_agent"),
 ]
 BUILDERS_NO_ID = [
@@ -224,6 +225,7 @@ _WRONG_VALUES = {
     "int": ["3", 1.5, True],
     "tick": [-1, 1.5, "3", False],
     "pos_int": [0, -2, 1.0, True],
+    "batch": [0, 65, 8.0, True, "8"],
     "float": [math.nan, math.inf, -math.inf, "1.0", True, [1.0]],
     "str": [3, b"bytes", ["a"]],
     "bool": [1, "true", 0.0],

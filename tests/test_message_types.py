@@ -15,7 +15,7 @@ from transport.bridge import Received
 # Every field of each type given a distinct value of its type (a compiled __init__ checks types),
 # so that a value landing in the wrong field shows.
 VALUES: dict[type, dict[str, object]] = {
-    Measurement: {"k": 3, "t": 0.5, "f": (1.0, 2.0), "vel": (3.0, 4.0), "tau": 0.25},
+    Measurement: {"k": 3, "t": 0.5, "f": (1.0, 2.0), "vel": (3.0, 4.0), "tau": 0.25, "batch": 8},
     Share: {"sender": 2, "k": 7, "t": 0.125, "vel": (0.1, 0.2), "deg": 3, "zij": {1: (0.3, 0.4)},
             "z": (0.5, 0.6), "consensus": ((1.0, 2.0, 3.0),), "omega": 0.7, "ready": 4,
             "aux": {"x": (8.0,)}, "flux": {1: (9.0, 10.0, 11.0)}, "zflux": {1: (12.0, 13.0)},

@@ -101,6 +101,7 @@ TYPES: dict[str, str] = {
     "int": "int",
     "tick": "int >= 0",
     "pos_int": "int >= 1",
+    "batch": f"int in [1, {checks.MAX_PAST + 1}]",
     "float": "finite float",
     "str": "str",
     "bool": "bool",
@@ -134,6 +135,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         "vel": required("vec2"),  # m/s, contact point velocity
         "tau": optional("float", default=0.0),  # N m
         "wall": optional("float"),  # sender's time.time() at publish, s
+        "b": optional("batch"),  # ticks in this tick's batch (the rig's, grown under load)
     },
     "truth": {
         **_HEADER,
@@ -215,6 +217,11 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "stop": {
         **_CTL_HEADER,
         "reason": required("str"),
+    },
+    "load": {  # an agent that fell behind: the share of its ticks late over the last second
+        **_HEADER,
+        "late": required("float"),  # fraction of the window's ticks stepped late, 0-1
+        "b": required("batch"),  # the batch it saw
     },
     "faults_ack": {  # an agent's answer to a fault change: applied from rig time t, or refused
         **_HEADER,
@@ -447,6 +454,7 @@ _JSON_TYPES: dict[str, dict[str, Any]] = {
     "int": {"type": "integer"},
     "tick": {"type": "integer", "minimum": 0},
     "pos_int": {"type": "integer", "minimum": 1},
+    "batch": {"type": "integer", "minimum": 1, "maximum": MAX_BATCH},
     "float": _NUMBER,
     "str": {"type": "string"},
     "bool": {"type": "boolean"},
@@ -508,7 +516,7 @@ def json_schema(kind: str) -> dict[str, Any]:
 
 _EXAMPLES: dict[str, dict[str, Any]] = {
     "meas": {"v": 1, "k": 1200, "t": 2.4, "f": [1.25, -0.5], "vel": [0.01, 0.02], "tau": 0.0,
-             "wall": 1718000000.125},
+             "wall": 1718000000.125, "b": 8},
     "truth": {"v": 1, "k": 1200, "t": 2.4, "p_c": [0.1, 0.2], "theta": 0.3, "v_c": [0.01, 0.0],
               "omega": 0.9, "contacts": [[0.5, 0.0], [0.0, 0.5], [-0.5, 0.0], [0.0, -0.5]],
               "m": 5.3, "J": 0.61, "z_c": [0.0, 0.1],
@@ -531,6 +539,7 @@ _EXAMPLES: dict[str, dict[str, Any]] = {
     "stop": {"v": 1, "k": 15000, "t": 30.0, "reason": "duration reached"},
     "desired": {"v": 1, "k": 1200, "t": 2.4, "v_d": [0.08, 0.0], "omega_d": 0.4,
                 "mode": "control", "w": 1.0},
+    "load": {"v": 1, "k": 2500, "t": 5.0, "late": 0.35, "b": 8},
     "faults_ack": {"v": 1, "k": 2500, "t": 5.0, "ok": True, "spec": {"between": [2, 3],
                                                                       "drop": 0.5}},
 }

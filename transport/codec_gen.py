@@ -34,6 +34,7 @@ REFUSES: dict[str, str] = {
     "int": "not (type(x) is int or is_int(x))",
     "tick": "not ((type(x) is int or is_int(x)) and x >= 0)",
     "pos_int": "not ((type(x) is int or is_int(x)) and x >= 1)",
+    "batch": f"not ((type(x) is int or is_int(x)) and 1 <= x <= {checks.MAX_PAST + 1})",
     "float": "not ((type(x) is float and x - x == 0.0) or num(x))",
     "str": "type(x) is not str",
     "bool": "type(x) is not bool",

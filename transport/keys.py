@@ -13,6 +13,7 @@ Keys (builder -> ``parse_key`` kind)::
     NS/agent/<i>/command     command_key(ns, i)      "command"
     NS/agent/<i>/faults_ack  faults_ack_key(ns, i)   "faults_ack"
     NS/agent/<i>/desired     desired_key(ns, i)      "desired"
+    NS/agent/<i>/load        load_key(ns, i)         "load"
     NS/ctl/faults            faults_key(ns)          "faults"
     NS/ctl/stop              stop_key(ns)            "stop"
     NS/alive/agent/<i>       alive_agent_key(ns, i)  "alive_agent"
@@ -33,11 +34,11 @@ _FORBIDDEN_CHARS = frozenset("*$#?")
 #: Kinds of key that carry a codec payload (the rest are liveliness tokens).
 PAYLOAD_KINDS = frozenset(
     {"meas", "truth", "status", "share", "estimate", "command", "faults", "stop", "faults_ack",
-     "desired"}
+     "desired", "load"}
 )
 LIVELINESS_KINDS = frozenset({"alive_agent", "alive_rig"})
 
-_AGENT_LEAVES = frozenset({"share", "estimate", "command", "faults_ack", "desired"})
+_AGENT_LEAVES = frozenset({"share", "estimate", "command", "faults_ack", "desired", "load"})
 _RIG_LEAVES = frozenset({"truth", "status"})
 _CTL_LEAVES = frozenset({"faults", "stop"})
 
@@ -109,6 +110,16 @@ def desired_key(ns: str, agent_id: int) -> str:
 def desired_wildcard(ns: str) -> str:
     """Every agent's desired motion."""
     return f"{validate_namespace(ns)}/agent/*/desired"
+
+
+def load_key(ns: str, agent_id: int) -> str:
+    """Agent ``agent_id`` saying it fell behind (the rig then sends larger batches)."""
+    return f"{validate_namespace(ns)}/agent/{_agent_chunk(agent_id)}/load"
+
+
+def load_wildcard(ns: str) -> str:
+    """Every agent's load reports."""
+    return f"{validate_namespace(ns)}/agent/*/load"
 
 
 def faults_key(ns: str) -> str:

@@ -74,6 +74,9 @@ def validate_meas(m: Any, fill: bool) -> str | None:
     x = m.get("wall", _ABSENT)
     if x is not _ABSENT and not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'wall': expected finite float"
+    x = m.get("b", _ABSENT)
+    if x is not _ABSENT and not ((type(x) is int or is_int(x)) and 1 <= x <= 64):
+        return "field 'b': expected int in [1, 64]"
     return None
 
 
@@ -549,6 +552,42 @@ def validate_stop(m: Any, fill: bool) -> str | None:
     return None
 
 
+def validate_load(m: Any, fill: bool) -> str | None:
+    if type(m) is not dict:
+        return "not a map"
+    try:
+        x = m["v"]
+    except KeyError:
+        return "missing field 'v'"
+    if not (type(x) is int and x == 1):
+        return "unsupported version"
+    try:
+        x = m["k"]
+    except KeyError:
+        return "missing field 'k'"
+    if not ((type(x) is int or is_int(x)) and x >= 0):
+        return "field 'k': expected int >= 0"
+    try:
+        x = m["t"]
+    except KeyError:
+        return "missing field 't'"
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
+        return "field 't': expected finite float"
+    try:
+        x = m["late"]
+    except KeyError:
+        return "missing field 'late'"
+    if not ((type(x) is float and x - x == 0.0) or num(x)):
+        return "field 'late': expected finite float"
+    try:
+        x = m["b"]
+    except KeyError:
+        return "missing field 'b'"
+    if not ((type(x) is int or is_int(x)) and 1 <= x <= 64):
+        return "field 'b': expected int in [1, 64]"
+    return None
+
+
 def validate_faults_ack(m: Any, fill: bool) -> str | None:
     if type(m) is not dict:
         return "not a map"
@@ -601,5 +640,6 @@ VALIDATORS: Final[dict[str, Callable[[Any, bool], str | None]]] = {
     "status": validate_status,
     "faults": validate_faults,
     "stop": validate_stop,
+    "load": validate_load,
     "faults_ack": validate_faults_ack,
 }

@@ -106,6 +106,7 @@ class AgentNode:
         self.estimate_pub = Publisher(session, keys.estimate_key(ns, self.i), "estimate",
                                       validate=False)
         self.ack_pub = Publisher(session, keys.faults_ack_key(ns, self.i), "faults_ack")
+        self.load_pub = Publisher(session, keys.load_key(ns, self.i), "load")
         self.acks: dict[str, dict[str, Any]] = {}  # fault change id -> our answer
         self.inbox = ThreadInbox()
         self.rejects = self.runtime.rejects
@@ -135,6 +136,7 @@ class AgentNode:
         self.share_pub.close()
         self.estimate_pub.close()
         self.ack_pub.close()
+        self.load_pub.close()
         for pub in (self.command_pub, self.desired_pub):
             if pub is not None:
                 pub.close()
@@ -272,6 +274,18 @@ class AgentNode:
             self._publish_command()
         if estimates:
             self._publish_batch(self.estimate_pub, estimates)
+            load = runtime.load_report()
+            if load is not None:
+                self._report_load(*load)
+
+    def _report_load(self, late: float, batch: int) -> None:
+        """Tell the rig that a second of our ticks was mostly late: it then sends larger
+        batches, which cost less per tick (docs/design.md, "Overload")."""
+        est = self.estimator
+        log.warning("agent %d: %.0f %% of the last second's ticks late at batches of %d ticks",
+                    self.i, 100 * late, batch)
+        self._publish(self.load_pub, {"v": 1, "k": est.k or 0, "t": est.t or 0.0,
+                                      "late": late, "b": batch})
 
     def _publish_command(self) -> None:
         """Closed loop: the command of the newest tick stepped (once per wake: the rig applies

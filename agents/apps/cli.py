@@ -60,6 +60,10 @@ BatchOpt = Annotated[int, typer.Option(
     "--batch", min=1, max=64, help="Ticks per message: the rig sends each agent's measurements "
     "B ticks at a time and the agents answer with one share message per batch (fewer wake-ups "
     "and messages; a share is seen from the next batch on).")]
+FixedBatchOpt = Annotated[bool, typer.Option(
+    "--fixed-batch", help="Keep --batch even when the machine falls behind. By default the rig "
+    "doubles its batch (up to 64) when a second of its own or an agent's ticks is mostly late, "
+    "which costs less CPU per tick.")]
 
 
 # -- topo ------------------------------------------------------------------------------------------
@@ -343,6 +347,7 @@ def up(
         "and messages, a quarter less CPU at 8 than at 4; a share is seen from the next batch on). "
         "Default: 8, or 2 per agent for teams of more than 4 (ring:16: 32).",
         show_default=False)] = None,
+    fixed_batch: FixedBatchOpt = False,
     require_on_time: Annotated[bool, typer.Option(
         "--require-on-time", help="Exit with status 1 when the machine did not keep up (more "
         "than 5 % of a process's ticks late; the summary's 'overloaded' says which).")] = False,
@@ -439,7 +444,8 @@ def up(
         restart=restart, estimator=estimator, record=record, summary=summary, control=control,
         control_options=control_opts,
         namespace=namespace, zenoh_config=zenoh_config, connect=tuple(connect or ()),
-        listen=listen, logs=logs, batch_ticks=batch, require_on_time=require_on_time,
+        listen=listen, logs=logs, batch_ticks=batch, fixed_batch=fixed_batch,
+        require_on_time=require_on_time,
         run=run_here, secure=secure))
     raise typer.Exit(code)
 
@@ -520,6 +526,7 @@ def hardware(
     no_wait: Annotated[bool, typer.Option("--no-wait", help="Start ticking without waiting "
                                           "for the agents.")] = False,
     batch: BatchOpt = 1,
+    fixed_batch: FixedBatchOpt = False,
     secure: SecureOpt = None,
 ) -> None:
     """The hardware process alone: drives the rig and publishes measurements, truth, status."""
@@ -535,7 +542,7 @@ def hardware(
             duration_s=opt.duration(duration) if duration is not None else None,
             namespace=namespace, connect=eps, zenoh_config=zcfg,
             control=control, wait_for_agents=not no_wait, wait_timeout_s=60.0,
-            batch_ticks=batch))
+            batch_ticks=batch, grow_batch=not fixed_batch))
     raise typer.Exit(code)
 
 

@@ -96,6 +96,7 @@ class UpOptions:
     logs: Path | None = None
     startup_timeout_s: float = 60.0
     batch_ticks: int = LIVE_BATCH_TICKS
+    fixed_batch: bool = False  # the rig keeps batch_ticks even when the machine falls behind
     require_on_time: bool = False
     # Split runs: the processes this machine starts, "hardware" and agent ids as text (None:
     # all of them, the whole run on one machine). See the module docstring.
@@ -202,6 +203,8 @@ class Supervisor:
             hw.append("--arm")
         if o.control:
             hw.append("--control")
+        if o.fixed_batch:
+            hw.append("--fixed-batch")
         if o.runs_hardware:
             self._add("hardware", cli_argv(*hw), max_restarts=0)
         for a in o.local_agents:
@@ -484,11 +487,14 @@ class Supervisor:
             lines.append(tracking_line(self.state))
         if self.failed:
             lines.append("failed: " + "; ".join(self.failed))
+        grown = batch_growth_line(rig)
+        if grown:
+            lines.append(grown)
         if self.overloaded:
             lines.append("overloaded (the machine did not keep up; estimates are late): "
                          + "; ".join(self.overloaded)
                          + (" — --require-on-time: exit 1" if self.opts.require_on_time else ""))
-            if self.opts.batch_ticks < MAX_BATCH:
+            if self.opts.batch_ticks < MAX_BATCH and not grown:
                 # Most of an agent's CPU is per message, not per tick (README, "Live").
                 lines.append(f"  a larger --batch (this run: {self.opts.batch_ticks}) costs less "
                              "CPU per tick, for later estimates")
@@ -618,12 +624,29 @@ def team_summary(state: RunState, config: Mapping[str, Any], agents: Iterable[in
     out = {"config": dict(config), "ticks": ticks, "agents": entries,
            "links": dict(sorted(links.items())), "stops": st.stops,
            "rig": {k: status.get(k) for k in ("ticks", "late_ticks", "state", "reason",
-                                               "fault", "cpu_s", "esc_commands", "realtime")}}
+                                               "fault", "cpu_s", "esc_commands", "realtime",
+                                               "batch", "batch_changes")}}
     if st.desired:  # closed loop
         st.tracking.saturated = dict(status.get("limit_counts") or {})
         out["tracking"] = {**st.tracking.to_dict(),
                            "stale_commands": status.get("stale_commands", 0)}
     return out
+
+
+def batch_growth_line(status: Mapping[str, Any]) -> str:
+    """What the rig's status says of batches grown under load (hardware.batch_growth), or ""."""
+    changes = status.get("batch_changes")
+    if not isinstance(changes, list) or not changes:
+        return ""
+    rate = status.get("k") / status["t"] if status.get("t") else None
+    steps = []
+    for c in changes:
+        if not isinstance(c, dict):
+            continue
+        at = f" at {c.get('k', 0) / rate:.1f} s" if rate else f" from tick {c.get('k')}"
+        steps.append(f"{c.get('batch')} ticks{at} ({c.get('why')})")
+    return ("fell back to larger batches (the machine did not keep up): " + "; ".join(steps)
+            + " — --batch sets the first one, --fixed-batch keeps it")
 
 
 def run_up(opts: UpOptions) -> int:

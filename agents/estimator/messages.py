@@ -20,20 +20,24 @@ from agents.estimator.planar import Vec2
 @dataclass(slots=True, init=False)
 class Measurement:
     """Agent i's own data at tick k: force `f` (N) it applies and the velocity `vel` (m/s) of its
-    contact point, both world frame; `tau` (N·m) a torque it applies (0 for ROSPO's turrets)."""
+    contact point, both world frame; `tau` (N·m) a torque it applies (0 for ROSPO's turrets);
+    `batch` the ticks of its batch when the rig says (it grows them under load), 0 when not."""
 
     k: int
     t: float
     f: Vec2
     vel: Vec2
     tau: float = 0.0
+    batch: int = 0
 
-    def __init__(self, k: int, t: float, f: Vec2, vel: Vec2, tau: float = 0.0) -> None:
+    def __init__(self, k: int, t: float, f: Vec2, vel: Vec2, tau: float = 0.0,
+                 batch: int = 0) -> None:
         self.k = k
         self.t = t
         self.f = f
         self.vel = vel
         self.tau = tau
+        self.batch = batch
 
 
 @dataclass(slots=True, init=False)

@@ -15,6 +15,7 @@ from agents.estimator.messages import Measurement
 from agents.formats.csvfiles import DataError, Tick
 from agents.formats.recording import RecordingError, read_recording
 from agents.formats.run_state import truth_from_wire
+from agents.formats.wire import measurement_from_wire
 from hardware.sim.load import Truth
 
 log = logging.getLogger(__name__)
@@ -40,9 +41,7 @@ def read_recorded_run(path: Path, agents: Sequence[int]) -> tuple[list[Tick], li
                                     f"topology (agents {sorted(wanted)})")
                 k = msg["k"]
                 times[k] = msg["t"]
-                by_tick.setdefault(k, {})[i] = Measurement(
-                    k, msg["t"], (msg["f"][0], msg["f"][1]), (msg["vel"][0], msg["vel"][1]),
-                    msg.get("tau", 0.0))
+                by_tick.setdefault(k, {})[i] = measurement_from_wire(msg)
             elif _TRUTH.match(topic):
                 truths[msg["k"]] = truth_from_wire(msg)
     except RecordingError as exc:

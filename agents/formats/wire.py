@@ -19,7 +19,7 @@ def _vec(v: Any) -> tuple[float, float] | None:
 
 def measurement_from_wire(msg: Mapping[str, Any]) -> Measurement:
     return Measurement(msg["k"], msg["t"], _vec(msg["f"]), _vec(msg["vel"]),  # type: ignore[arg-type]
-                       msg.get("tau", 0.0))
+                       msg.get("tau", 0.0), msg.get("b", 0))
 
 
 def share_to_wire(s: Share) -> dict[str, Any]:

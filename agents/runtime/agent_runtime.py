@@ -72,7 +72,14 @@ class RuntimeOptions:
     """How long a measurement waits for the neighbours' previous shares."""
     batch_ticks: int = 1
     """Ticks per batch: the rig sends measurements, and agents their shares, B ticks at a time
-    (batches aligned on k mod B = 0). A share then becomes visible from the next batch on."""
+    (batches aligned on k mod B = 0). A share then becomes visible from the next batch on. A
+    measurement that names its batch (`Measurement.batch`: the rig grew it under load) is
+    stepped in that one."""
+    load_window_ticks: int = 500
+    """Late ticks are judged over windows of this many stepped ticks (1 s at 500 Hz) for
+    `load_report`."""
+    load_report_frac: float = 0.2
+    """A window with at least this fraction of its ticks late is reported (`load_report`)."""
 
 
 @dataclass
@@ -111,6 +118,10 @@ class AgentRuntime:
         self.control: ControlLink | None = None  # closed loop: set by the driver
         self.command: Command | None = None  # the controller's, for the tick just stepped
         self._pending: deque[Share] = deque()  # this batch's shares before its last tick
+        self._step_batch = self.options.batch_ticks  # the batch of the tick last stepped
+        self._window_ticks = 0
+        self._window_late = 0
+        self._load: float | None = None  # a window's late fraction, to report
 
     # -- events ---------------------------------------------------------------------------------
     def measurement(self, meas: Measurement, now: float, extra: Any = None) -> None:
@@ -170,15 +181,20 @@ class AgentRuntime:
                 self._drop(j, "silent", f"no share for {1e3 * (now - seen):.0f} ms")
 
     # -- the tick -------------------------------------------------------------------------------
-    def batch_first(self, k: int) -> int:
-        """The first tick of tick k's batch."""
-        return k - k % self.options.batch_ticks
+    def batch_of(self, meas: Measurement) -> int:
+        """Ticks in `meas`'s batch: what the rig says, else `batch_ticks`."""
+        return meas.batch or self.options.batch_ticks
+
+    def batch_first(self, meas: Measurement) -> int:
+        """The first tick of `meas`'s batch."""
+        k = meas.k
+        return k - k % (meas.batch or self.options.batch_ticks)
 
     def waiting(self) -> bool:
         """Whether the next held measurement still waits for a neighbour's previous share."""
         if not self.held:
             return False
-        need = self.batch_first(self.held[0].meas.k) - 1
+        need = self.batch_first(self.held[0].meas) - 1
         arrived, down, alive = self.arrived_k, self.down, self.alive
         for j in self.neighbours:  # a loop, not any(): this runs every tick of every agent
             got = arrived.get(j)
@@ -193,8 +209,10 @@ class AgentRuntime:
         """Whether a measurement of a later batch than the next one is already held (then the
         next one does not wait: the host is behind)."""
         held = self.held
-        return bool(held) and held[-1].meas.k >= self.batch_first(held[0].meas.k) + \
-            self.options.batch_ticks
+        if not held:
+            return False
+        first = held[0].meas
+        return held[-1].meas.k >= self.batch_first(first) + self.batch_of(first)
 
     def deadline(self) -> float | None:
         """When the next held measurement stops waiting (driver's clock), if one is held."""
@@ -215,8 +233,9 @@ class AgentRuntime:
 
     def step(self, meas: Measurement) -> tuple[Share, Estimate]:
         """Step the estimator with ``meas`` and what the links have delivered by its time."""
-        inbox = [msg for _, msg in self.deliveries.due(meas.t, self.batch_first(meas.k))]
+        inbox = [msg for _, msg in self.deliveries.due(meas.t, self.batch_first(meas))]
         self.ticks += 1
+        self._step_batch = self.batch_of(meas)
         share, est = self.estimator.step(meas, inbox)  # type: ignore[arg-type]
         if self.control is not None:
             self.command = self.control.after_step(share, est)
@@ -229,7 +248,7 @@ class AgentRuntime:
         a share is state of which the receiver only keeps the newest (docs/design.md, "share").
         With the "consensus" team every share goes out.
         A batch whose last tick never came (a tick the rig dropped) rides with the next one."""
-        b = self.options.batch_ticks
+        b = self._step_batch
         # The thesis's consensus (no ledger) iterates on fluxes a share carries on its own tick
         # only: it gets every tick's share.
         if b == 1 or self.estimator.ledger is None:
@@ -255,9 +274,22 @@ class AgentRuntime:
         late: more than a batch period (a batch's ticks are stepped one after the other once it
         arrived)."""
         self.latency.add(seconds)
-        late = seconds > self.ts * self.options.batch_ticks
+        late = seconds > self.ts * self._step_batch
         self.late_ticks += late
+        self._window_late += late
+        self._window_ticks += 1
+        if self._window_ticks >= self.options.load_window_ticks:
+            frac = self._window_late / self._window_ticks
+            if frac >= self.options.load_report_frac:
+                self._load = frac
+            self._window_ticks = self._window_late = 0
         return late
+
+    def load_report(self) -> tuple[float, int] | None:
+        """(late fraction, batch) of the last window if it was overloaded, once: the driver
+        tells the rig, which then sends larger batches (docs/design.md, "Overload")."""
+        frac, self._load = self._load, None
+        return None if frac is None else (frac, self._step_batch)
 
     # -- edges ----------------------------------------------------------------------------------
     def _drop(self, j: int, why: str, detail: str) -> None:
