@@ -1,6 +1,7 @@
 """The live system with headroom (issue 12's scenarios), one `agents up` run per case.
 
     python benchmarks/headroom.py [--only line4-busy1] [--duration-scale 1.0] [--batch B]
+                                  [--fixed-batch]
 
 Cases: line4 60 s with `--record` beside one busy loop (`python -c 'while 1: pass'`: half of a
 2-core machine), line:8 40 s on the whole machine, ring:16 30 s, line4 60 s beside three busy
@@ -36,7 +37,7 @@ TOP_BIN_MS = 50.0  # the latency histogram's last bin: a p99 there means "50 ms 
 
 
 def run_case(name: str, topology: str, duration: float, busy: int, record: bool,
-             scratch: Path, batch: int | None = None) -> dict:
+             scratch: Path, batch: int | None = None, fixed: bool = False) -> dict:
     summary = scratch / f"{name}.json"
     cmd = [sys.executable, "-m", "agents", "up", "--topology", topology,
            "--duration", f"{duration:g}s", "--summary", str(summary), "--namespace", f"hr{name}",
@@ -45,6 +46,8 @@ def run_case(name: str, topology: str, duration: float, busy: int, record: bool,
         cmd += ["--record", str(scratch / f"{name}.mcap")]
     if batch is not None:
         cmd += ["--batch", str(batch)]
+    if fixed:
+        cmd.append("--fixed-batch")
     loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(busy)]
     try:
         subprocess.run(cmd, check=False, capture_output=True, timeout=duration + 240)
@@ -100,6 +103,11 @@ def report(name: str, s: dict, targets_name: str) -> None:
           f"{min(agent_cpu) / seconds:.2f}-{max(agent_cpu) / seconds:.2f} each, "
           f"{sum(agent_cpu) / seconds:.2f} together")
     print(f"  overloaded: {'; '.join(s.get('overloaded') or []) or 'no'}")
+    changes = rig.get("batch_changes") or []
+    if changes:
+        rate = s["config"].get("rate_hz") or 500.0
+        print("  batch grew: " + "; ".join(f"{c['batch']} at {c['k'] / rate:.1f} s ({c['why']})"
+                                          for c in changes))
 
 
 def main() -> None:
@@ -108,6 +116,8 @@ def main() -> None:
     ap.add_argument("--duration-scale", type=float, default=1.0,
                     help="multiply every case's duration (shorter trial runs)")
     ap.add_argument("--batch", type=int, help="ticks per message (default: agents up's)")
+    ap.add_argument("--fixed-batch", action="store_true",
+                    help="keep --batch under load (agents up --fixed-batch)")
     args = ap.parse_args()
     cases = [c for c in CASES if args.only in (None, c[0])]
     if not cases:
@@ -117,7 +127,7 @@ def main() -> None:
             print(f"running {name}: {topology}, {duration * args.duration_scale:g} s, "
                   f"{busy} busy loop(s){', recording' if record else ''} ...", flush=True)
             s = run_case(name, topology, duration * args.duration_scale, busy, record, Path(d),
-                         args.batch)
+                         args.batch, args.fixed_batch)
             report(name, s, targets)
 
 

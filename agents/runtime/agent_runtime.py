@@ -9,7 +9,8 @@ process (`agents.apps.agent_process`) feeds it from Zenoh on the monotonic clock
 test `tests/test_runtime.py` checks it byte for byte under several fault settings.
 
 Tick discipline. Measurement k is stepped with the neighbours' shares of ticks before its batch
-(batches of `batch_ticks` ticks; 1: ticks < k) that the fault model of their link
+(batches of `batch_ticks` ticks, or of the size the measurement names when the rig grew it under
+load: docs/design.md, "Overload"; 1: ticks < k) that the fault model of their link
 (`transport.delivery`) delivers by t_k (rig time: t_send + the drawn delay). Before stepping, the
 runtime holds the measurement until every active neighbour's share of the previous batch's last
 tick has physically arrived, at most `wait_s` on the driver's clock, so that the host's own
