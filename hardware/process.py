@@ -66,6 +66,7 @@ from hardware.backend import (
 )
 from hardware.batch_growth import BatchGrowth, GrowthOptions
 from hardware.processes import PARENT_ENV, supervisor_gone
+from hardware.realtime import freeze_startup_heap
 from hardware.ticker import PeriodicThread
 from transport import codec, keys
 from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
@@ -653,6 +654,7 @@ async def _run_phases(run: _Run) -> int:
             _error(problem)
             return EXIT_NOT_READY
         if run.stop_reason is None:
+            log.debug("%d start-up objects frozen", freeze_startup_heap())
             await run.tick_loop()
         await run.finish()
         if run.failed:

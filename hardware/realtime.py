@@ -1,4 +1,5 @@
-"""Real-time scheduling of the hardware process (Linux ``SCHED_FIFO``).
+"""Real-time scheduling of the hardware process (Linux ``SCHED_FIFO``), and keeping the
+garbage collector's pauses out of every live process's loop (:func:`freeze_startup_heap`).
 
 The ESC link wants a command every millisecond. Under the default scheduler a process that wakes
 for that competes with every runnable process on the machine (on a 2-core ODROID or laptop: four
@@ -23,6 +24,7 @@ their emulation must not lose its CPU to the host's ordinary processes either. I
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 from collections.abc import Callable
@@ -127,3 +129,15 @@ def _normal(why: str) -> str:
     log.warning("real-time scheduling: %s; running with normal scheduling (the 1 kHz ESC "
                 "commands may then be late on a busy machine)", why)
     return f"normal ({why})"
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then move every object allocated so far (imported modules, the Zenoh
+    session, configuration: some 50 000) to the collector's permanent generation; returns how
+    many. Without it, each full collection of a live process walks all of them, and one did:
+    86 ms in the simulated rig's steady state, 17 ms in an agent's (line4, 30 s), every agent
+    late for that long. Call it once start-up is over, before the loop."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+

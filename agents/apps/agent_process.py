@@ -38,6 +38,7 @@ from agents.formats.wire import estimate_to_wire, measurement_from_wire, share_f
 from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
 from agents.runtime.control_link import ControlLink, ControlOptions
 from hardware.processes import supervisor_gone
+from hardware.realtime import freeze_startup_heap
 from topologies import Topology
 from transport import keys
 from transport.bridge import Publisher, Received, declare_alive
@@ -365,6 +366,7 @@ def run_agent(opts: AgentOptions) -> int:
             signal.signal(sig, on_signal)
         node.start()
         log.info("agent %d up: neighbours %s", opts.agent, list(node.neighbours))
+        freeze_startup_heap()
         try:
             node.run()
             # A last health report, so the supervisor's summary has the final counts.

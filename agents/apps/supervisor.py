@@ -42,6 +42,7 @@ from agents.formats.summary import overload, write_summary
 from agents.runtime.agent_runtime import LIVE_BATCH_TICKS
 from agents.runtime.control_link import ControlOptions
 from hardware.processes import ManagedProcess, cli_argv, describe_exit, stop_all
+from hardware.realtime import freeze_startup_heap
 from topologies import Topology
 from transport import codec, keys
 from transport.bridge import Publisher, Received, Subscription, subscribe_to_queue, watch_alive
@@ -340,6 +341,7 @@ class Supervisor:
             started = time.monotonic()
             try:
                 await self._wait_for_start(started)
+                freeze_startup_heap()
                 await self._supervise(started)
             finally:
                 reason = self.stop_reason or "stopped"
