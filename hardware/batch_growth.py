@@ -81,12 +81,12 @@ class BatchGrowth:
             return False
         return self._grow(k, f"{100 * frac:.0f} % of the rig's ticks late")
 
-    def agent_load(self, k: int, agent: int, late: float, batch: int, upto: int) -> bool:
-        """Agent `agent` said, at rig tick k, that `late` (0-1) of a second of its ticks up to
-        tick `upto`, at `batch`, were late; True if that asked for a larger batch. A report
-        about a batch already grown past, or about ticks of the settling (an agent behind is
-        still working off the start's backlog), asks nothing."""
-        if k < self._judge_from or upto < self._judge_from or batch < self.target:
+    def agent_load(self, k: int, agent: int, late: float, batch: int, since: int) -> bool:
+        """Agent `agent` said, at rig tick k, that `late` (0-1) of its ticks from tick `since`
+        on, at `batch`, were late; True if that asked for a larger batch. A report about a
+        batch already grown past, or about ticks of the settling (an agent behind is still
+        working off the start's backlog), asks nothing."""
+        if k < self._judge_from or since < self._judge_from or batch < self.target:
             return False
         return self._grow(k, f"agent {agent}: {100 * late:.0f} % of its ticks late")
 

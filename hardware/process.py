@@ -326,7 +326,8 @@ class _Run:
             return
         msg = codec.decode_or_count("load", item.payload, self.rejects, item.key)
         if msg is not None and self.growth is not None:
-            self.growth.agent_load(self.last_k, agent, msg["late"], msg["b"], msg["k"])
+            self.growth.agent_load(self.last_k, agent, msg["late"], msg["b"],
+                                   msg["k"] - msg["n"] + 1)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         try:

@@ -40,7 +40,7 @@ def test_agent_reports_grow_once_per_settling_and_not_for_an_old_batch() -> None
     growth = BatchGrowth(4, OPTS)
     assert not growth.agent_load(100, 2, 0.9, 4, 100)  # still settling after the start
     assert not growth.agent_load(250, 2, 0.9, 4, 150)  # about the start: a backlog draining
-    assert growth.agent_load(250, 2, 0.9, 4, 240)
+    assert growth.agent_load(250, 2, 0.9, 4, 210)
     assert not growth.agent_load(260, 3, 0.9, 4, 250)  # the same overload, seen by another agent
     assert [growth.batch_for(k) for k in (250, 251, 252, 256)] == [4, 4, 4, 8]
     assert not growth.agent_load(500, 3, 0.9, 8, 440)  # about ticks of the settling

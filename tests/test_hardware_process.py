@@ -346,10 +346,15 @@ async def test_an_agent_that_falls_behind_gets_larger_batches(router_endpoint, p
     with Publisher(peer, keys.load_key(ns, 2), "load") as load, \
             Publisher(peer, keys.load_key(ns, 9), "load") as stranger:
         peer.put(keys.load_key(ns, 2), b"\xc1 not msgpack")
-        stranger.put({"v": 1, "k": 0, "t": 0.0, "late": 0.9, "b": 4})
-        load.put({"v": 1, "k": 5, "t": 0.025, "late": 0.9, "b": 4})  # about the start: ignored
+        stranger.put({"v": 1, "k": 0, "t": 0.0, "late": 0.9, "n": 1, "b": 4})
+        # About ticks of the start's settling: asks nothing
         upto = seen["meas", 1][-1]["k"]
-        load.put({"v": 1, "k": upto, "t": upto / RATE_HZ, "late": 0.9, "b": 4})
+        load.put({"v": 1, "k": upto, "t": upto / RATE_HZ, "late": 0.9, "n": upto, "b": 4})
+        await asyncio.sleep(0.3)
+        assert {m.get("b") for m in seen["meas", 1]} == {4}
+        upto = seen["meas", 1][-1]["k"]
+        load.put({"v": 1, "k": upto, "t": upto / RATE_HZ, "late": 0.9,
+                  "n": upto - int(2 * RATE_HZ), "b": 4})
         await wait_until(lambda: seen["meas", 1][-1].get("b") == 8, "batches of 8")
     await wait_until(lambda: len(seen.samples["meas", 1]) > 2 + next(
         i for i, s in enumerate(seen.msgs["meas", 1]) if s["b"] == 8) // 8, "a few of them")

@@ -221,6 +221,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     "load": {  # an agent that fell behind: the share of its ticks late over the last second
         **_HEADER,
         "late": required("float"),  # fraction of the window's ticks stepped late, 0-1
+        "n": required("pos_int"),  # ticks in the window, the last of them k
         "b": required("batch"),  # the batch it saw
     },
     "faults_ack": {  # an agent's answer to a fault change: applied from rig time t, or refused
@@ -539,7 +540,7 @@ _EXAMPLES: dict[str, dict[str, Any]] = {
     "stop": {"v": 1, "k": 15000, "t": 30.0, "reason": "duration reached"},
     "desired": {"v": 1, "k": 1200, "t": 2.4, "v_d": [0.08, 0.0], "omega_d": 0.4,
                 "mode": "control", "w": 1.0},
-    "load": {"v": 1, "k": 2500, "t": 5.0, "late": 0.35, "b": 8},
+    "load": {"v": 1, "k": 2500, "t": 5.0, "late": 0.35, "n": 500, "b": 8},
     "faults_ack": {"v": 1, "k": 2500, "t": 5.0, "ok": True, "spec": {"between": [2, 3],
                                                                       "drop": 0.5}},
 }

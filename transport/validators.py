@@ -580,6 +580,12 @@ def validate_load(m: Any, fill: bool) -> str | None:
     if not ((type(x) is float and x - x == 0.0) or num(x)):
         return "field 'late': expected finite float"
     try:
+        x = m["n"]
+    except KeyError:
+        return "missing field 'n'"
+    if not ((type(x) is int or is_int(x)) and x >= 1):
+        return "field 'n': expected int >= 1"
+    try:
         x = m["b"]
     except KeyError:
         return "missing field 'b'"

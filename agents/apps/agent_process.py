@@ -279,14 +279,14 @@ class AgentNode:
             if load is not None:
                 self._report_load(*load)
 
-    def _report_load(self, late: float, batch: int) -> None:
+    def _report_load(self, late: float, ticks: int, batch: int) -> None:
         """Tell the rig that a second of our ticks was mostly late: it then sends larger
         batches, which cost less per tick (docs/design.md, "Overload")."""
         est = self.estimator
         log.warning("agent %d: %.0f %% of the last second's ticks late at batches of %d ticks",
                     self.i, 100 * late, batch)
         self._publish(self.load_pub, {"v": 1, "k": est.k or 0, "t": est.t or 0.0,
-                                      "late": late, "b": batch})
+                                      "late": late, "n": ticks, "b": batch})
 
     def _publish_command(self) -> None:
         """Closed loop: the command of the newest tick stepped (once per wake: the rig applies

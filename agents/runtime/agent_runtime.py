@@ -122,7 +122,7 @@ class AgentRuntime:
         self._step_batch = self.options.batch_ticks  # the batch of the tick last stepped
         self._window_ticks = 0
         self._window_late = 0
-        self._load: float | None = None  # a window's late fraction, to report
+        self._load: tuple[float, int] | None = None  # a window's late fraction and ticks
 
     # -- events ---------------------------------------------------------------------------------
     def measurement(self, meas: Measurement, now: float, extra: Any = None) -> None:
@@ -282,15 +282,16 @@ class AgentRuntime:
         if self._window_ticks >= self.options.load_window_ticks:
             frac = self._window_late / self._window_ticks
             if frac >= self.options.load_report_frac:
-                self._load = frac
+                self._load = (frac, self._window_ticks)
             self._window_ticks = self._window_late = 0
         return late
 
-    def load_report(self) -> tuple[float, int] | None:
-        """(late fraction, batch) of the last window if it was overloaded, once: the driver
-        tells the rig, which then sends larger batches (docs/design.md, "Overload")."""
-        frac, self._load = self._load, None
-        return None if frac is None else (frac, self._step_batch)
+    def load_report(self) -> tuple[float, int, int] | None:
+        """(late fraction, ticks, batch) of the last window, ending at the tick last stepped,
+        if it was overloaded, once: the driver tells the rig, which then sends larger batches
+        (docs/design.md, "Overload")."""
+        load, self._load = self._load, None
+        return None if load is None else (load[0], load[1], self._step_batch)
 
     # -- edges ----------------------------------------------------------------------------------
     def _drop(self, j: int, why: str, detail: str) -> None:
