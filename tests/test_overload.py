@@ -22,6 +22,42 @@ def test_late_processes_are_named_with_their_share_and_worst_latency() -> None:
                        "agent 3: 6 % of ticks late, worst 42 ms", "rig: 23 % of ticks late"]
 
 
+def test_grown_batches_are_an_overload() -> None:
+    s = summary({"1": 0}, rig_late=0)
+    s["rig"]["batch_changes"] = [{"k": 1500, "batch": 16, "why": "agent 2: 30 % of its ticks late"},
+                                 {"k": 3008, "batch": 32, "why": "agent 1: 25 % of its ticks late"}]
+    assert overload(s) == ["batches grew to 32 ticks (agent 2: 30 % of its ticks late)"]
+
+
 def test_missing_counts_say_nothing() -> None:
     assert overload({"agents": {"1": {"ticks": None, "late_ticks": None}}, "rig": {}}) == []
     assert overload({}) == []
+
+
+def test_an_agent_reports_a_second_mostly_late_once() -> None:
+    """AgentRuntime.load_report: windows of `load_window_ticks` stepped ticks, late = more than a
+    batch period after publication; a window with a fifth of them late is reported, once."""
+    from agents.estimator import preset
+    from agents.estimator.messages import Measurement
+    from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
+
+    runtime = AgentRuntime(1, (2,), 2, preset("default"),
+                           options=RuntimeOptions(batch_ticks=8, wait_s=0.0))
+    period = 8 * runtime.ts  # what "late" means at batches of 8
+
+    def second(late_every: int, k0: int, batch: int = 0) -> None:
+        for k in range(k0, k0 + 500):
+            runtime.measurement(Measurement(k, k * runtime.ts, (0.0, 0.0), (0.0, 0.0), 0.0, batch),
+                                k * runtime.ts)
+            held = runtime.next_step(k * runtime.ts + 1.0)
+            assert held is not None
+            runtime.step(held.meas)
+            runtime.latency_observed(2 * period if k % late_every == 0 else 0.5 * period)
+
+    second(10, 0)  # 10 % late
+    assert runtime.load_report() is None
+    second(4, 500)  # 25 % late
+    assert runtime.load_report() == (0.25, 500, 8)
+    assert runtime.load_report() is None  # once
+    second(4, 1008, batch=16)  # the rig grew the batch: late is now past 16 ticks
+    assert runtime.load_report() is None

@@ -39,3 +39,15 @@ def test_a_reason_already_said_is_not_repeated(monkeypatch: pytest.MonkeyPatch) 
     assert "rig:" not in text
     text = end_lines(monkeypatch, "interrupted (Ctrl-C)", {"state": "running"})
     assert "rig:" not in text
+
+
+def test_grown_batches_are_said_with_when_and_why(monkeypatch: pytest.MonkeyPatch) -> None:
+    status = {"state": "stopped", "reason": "duration reached", "k": 15000, "t": 30.0,
+              "batch": 16, "batch_changes": [{"k": 1504, "batch": 16,
+                                               "why": "agent 3: 42 % of its ticks late"}]}
+    text = end_lines(monkeypatch, "duration reached", status)
+    assert "fell back to larger batches" in text
+    assert "16 ticks at 3.0 s (agent 3: 42 % of its ticks late)" in text
+    assert "--fixed-batch" in text
+    assert "fell back" not in end_lines(monkeypatch, "duration reached",
+                                        {"state": "stopped", "k": 15000, "t": 30.0, "batch": 8})

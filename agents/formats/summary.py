@@ -74,7 +74,8 @@ def overload(summary: Mapping[str, Any]) -> list[str]:
     """Why a live run's summary says the host did not keep up, one phrase per process (empty:
     it kept up): more than OVERLOAD_LATE_FRACTION of its ticks late (an agent: later than a
     batch period after the measurement was published; the rig: later than half of its wake-up
-    period, a tick or, simulated, a batch)."""
+    period, a tick or, simulated, a batch); or the rig had to send larger batches than the run
+    asked for (hardware.batch_growth: a second of its own or an agent's ticks mostly late)."""
     found = []
     for agent, entry in sorted((summary.get("agents") or {}).items()):
         ticks, late = entry.get("ticks") or 0, entry.get("late_ticks") or 0
@@ -86,6 +87,9 @@ def overload(summary: Mapping[str, Any]) -> list[str]:
     ticks, late = rig.get("ticks") or 0, rig.get("late_ticks") or 0
     if ticks and late / ticks > OVERLOAD_LATE_FRACTION:
         found.append(f"rig: {100 * late / ticks:.0f} % of ticks late")
+    grown = [c for c in rig.get("batch_changes") or [] if isinstance(c, Mapping)]
+    if grown:
+        found.append(f"batches grew to {grown[-1].get('batch')} ticks ({grown[0].get('why')})")
     return found
 
 
