@@ -364,9 +364,9 @@ def run_agent(opts: AgentOptions) -> int:
 
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, on_signal)
+        freeze_startup_heap()  # before the liveliness token lets the rig start ticking
         node.start()
         log.info("agent %d up: neighbours %s", opts.agent, list(node.neighbours))
-        freeze_startup_heap()
         try:
             node.run()
             # A last health report, so the supervisor's summary has the final counts.

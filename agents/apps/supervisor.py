@@ -335,13 +335,13 @@ class Supervisor:
                                                for k, v in self.config_record().items()})
             loop.add_signal_handler(signal.SIGINT, self._on_sigint)
             loop.add_signal_handler(signal.SIGTERM, self._on_sigterm)
+            freeze_startup_heap()  # its pauses would come while the run ticks
             self._make_children()
             for child in self.children.values():
                 child.start()
             started = time.monotonic()
             try:
                 await self._wait_for_start(started)
-                freeze_startup_heap()
                 await self._supervise(started)
             finally:
                 reason = self.stop_reason or "stopped"

@@ -188,8 +188,7 @@ class AgentRuntime:
 
     def batch_first(self, meas: Measurement) -> int:
         """The first tick of `meas`'s batch."""
-        k = meas.k
-        return k - k % (meas.batch or self.options.batch_ticks)
+        return meas.k - meas.k % self.batch_of(meas)
 
     def waiting(self) -> bool:
         """Whether the next held measurement still waits for a neighbour's previous share."""
