@@ -44,7 +44,8 @@ from agents.estimator.velocity import com_velocity
 
 log = logging.getLogger(__name__)
 
-HISTORY_TICKS = 500  # own-velocity / edge-vector history for tick pairing (1 s at 500 Hz)
+HISTORY_TICKS = 2048  # own-velocity / edge-vector history for tick pairing (4 s at 500 Hz,
+# as lagged.LAG_TICKS: a neighbour that far behind, a host working off a backlog, still pairs)
 _MISSING = object()
 _SHARE_ORDER = attrgetter("sender", "k")
 _OMEGA_SAMPLE_SPREAD_S = 0.1  # stage 6 averages the edges sampled within this of the newest
