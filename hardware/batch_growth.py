@@ -6,8 +6,10 @@ a publish per process), so when ticks come late the cheapest thing to give up is
 the rig doubles the ticks per measurement sample, and the agents follow, since every measurement
 names its batch (`"b"`) and an agent shares once per batch of the measurements it gets.
 
-Judged on two signals, in rig ticks: the rig's own late ticks over a window, and the load reports
-of agents (`NS/agent/<i>/load`: a second of their ticks mostly late). After the start and after
+Judged on two signals, in rig ticks: the rig's own late ticks over a window (the simulated rig,
+an ordinary process competing with the agents for the CPU; the real one runs under SCHED_FIFO
+and is late for reasons of its own devices, which fewer messages do not cure), and the load
+reports of agents (`NS/agent/<i>/load`: a second of their ticks mostly late). After the start and after
 each growth the judgement waits `settle_ticks`, for the backlog to drain at the new rate.
 Batches only grow; a run that needed them keeps them (the summary says so).
 
@@ -32,6 +34,8 @@ class GrowthOptions:
 
     late_frac: float = 0.2
     """The rig's own ticks late over a window at least this often means overloaded."""
+    own_ticks: bool = True
+    """Whether the rig's own late ticks count (the simulated rig's do, the real rig's not)."""
     window_ticks: int = 500
     """The rig judges its own lateness over windows of this many ticks (1 s at 500 Hz)."""
     settle_ticks: int = 1000
@@ -40,10 +44,11 @@ class GrowthOptions:
     """Never more ticks per sample than this."""
 
     @classmethod
-    def at_rate(cls, rate_hz: float, window_s: float = 1.0, settle_s: float = 2.0) -> GrowthOptions:
+    def at_rate(cls, rate_hz: float, window_s: float = 1.0, settle_s: float = 2.0,
+                own_ticks: bool = True) -> GrowthOptions:
         """Windows of `window_s` and settling of `settle_s` (s) at `rate_hz` ticks a second."""
         return cls(window_ticks=max(1, round(window_s * rate_hz)),
-                   settle_ticks=max(1, round(settle_s * rate_hz)))
+                   settle_ticks=max(1, round(settle_s * rate_hz)), own_ticks=own_ticks)
 
 
 class BatchGrowth:
@@ -69,7 +74,7 @@ class BatchGrowth:
 
     def tick_done(self, k: int, late: bool) -> bool:
         """The rig's tick k went out, `late` or not; True if that asked for a larger batch."""
-        if k < self._judge_from:
+        if k < self._judge_from or not self.options.own_ticks:
             return False
         self._ticks += 1
         self._late += late

@@ -227,8 +227,8 @@ class _Run:
         self.backend = backend
         self.loop = asyncio.get_running_loop()
         self.period = 1.0 / opts.rate_hz
-        self.growth = BatchGrowth(opts.batch_ticks, GrowthOptions.at_rate(opts.rate_hz)) \
-            if opts.grow_batch else None
+        self.growth = BatchGrowth(opts.batch_ticks, GrowthOptions.at_rate(
+            opts.rate_hz, own_ticks=opts.rig == "sim")) if opts.grow_batch else None
         self.batch = opts.batch_ticks
         self.wake_every = opts.batch_ticks if opts.rig == "sim" else 1
         self.status_every = max(1, round(opts.rate_hz / STATUS_RATE_HZ))

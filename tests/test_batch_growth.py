@@ -36,6 +36,12 @@ def test_late_ticks_double_the_batch_at_an_aligned_tick_after_settling() -> None
     assert all(k % 16 == 0 for k in firsts)
 
 
+def test_the_real_rigs_own_late_ticks_do_not_count() -> None:
+    growth = BatchGrowth(8, GrowthOptions(window_ticks=100, settle_ticks=200, own_ticks=False))
+    assert set(_run(growth, range(2000), late_every=1)) == {8}
+    assert growth.agent_load(2000, 1, 0.5, 8, 1500)  # its agents' reports still do
+
+
 def test_agent_reports_grow_once_per_settling_and_not_for_an_old_batch() -> None:
     growth = BatchGrowth(4, OPTS)
     assert not growth.agent_load(100, 2, 0.9, 4, 100)  # still settling after the start
