@@ -62,8 +62,8 @@ BatchOpt = Annotated[int, typer.Option(
     "and messages; a share is seen from the next batch on).")]
 FixedBatchOpt = Annotated[bool, typer.Option(
     "--fixed-batch", help="Keep --batch even when the machine falls behind. By default the rig "
-    "doubles its batch (up to 64) when a second of its own or an agent's ticks is mostly late, "
-    "which costs less CPU per tick.")]
+    "doubles its batch (up to 64) when a fifth of a second of an agent's ticks (or of the "
+    "simulated rig's own) were late, which costs less CPU per tick.")]
 
 
 # -- topo ------------------------------------------------------------------------------------------
