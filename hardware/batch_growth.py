@@ -9,8 +9,8 @@ names its batch (`"b"`) and an agent shares once per batch of the measurements i
 Judged on two signals, in rig ticks: the rig's own late ticks over a window (the simulated rig,
 an ordinary process competing with the agents for the CPU; the real one runs under SCHED_FIFO
 and is late for reasons of its own devices, which fewer messages do not cure), and the load
-reports of agents (`NS/agent/<i>/load`: a second of their ticks mostly late). After the start and after
-each growth the judgement waits `settle_ticks`, for the backlog to drain at the new rate.
+reports of agents (`NS/agent/<i>/load`: a fifth of a second of their ticks late). After the
+start and after each growth the judgement waits `settle_ticks`, for the backlog to drain at the new rate.
 Batches only grow; a run that needed them keeps them (the summary says so).
 
 Sans-I/O: ticks, lateness and reports in, the batch of each tick out. A new batch starts at the
@@ -23,9 +23,9 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-log = logging.getLogger(__name__)
+from transport.codec import MAX_BATCH
 
-MAX_GROWN_BATCH = 64  # transport.codec.MAX_BATCH: a batch must fit one share's `past`
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -40,15 +40,16 @@ class GrowthOptions:
     """The rig judges its own lateness over windows of this many ticks (1 s at 500 Hz)."""
     settle_ticks: int = 1000
     """After the start and after a growth, judge nothing for this many ticks."""
-    max_batch: int = MAX_GROWN_BATCH
-    """Never more ticks per sample than this."""
+    max_batch: int = MAX_BATCH
+    """Never more ticks per sample than this (a batch's velocities must fit one share)."""
 
     @classmethod
     def at_rate(cls, rate_hz: float, window_s: float = 1.0, settle_s: float = 2.0,
-                own_ticks: bool = True) -> GrowthOptions:
+                own_ticks: bool = True, max_batch: int = MAX_BATCH) -> GrowthOptions:
         """Windows of `window_s` and settling of `settle_s` (s) at `rate_hz` ticks a second."""
         return cls(window_ticks=max(1, round(window_s * rate_hz)),
-                   settle_ticks=max(1, round(settle_s * rate_hz)), own_ticks=own_ticks)
+                   settle_ticks=max(1, round(settle_s * rate_hz)), own_ticks=own_ticks,
+                   max_batch=max_batch)
 
 
 class BatchGrowth:

@@ -227,9 +227,10 @@ class _Run:
         self.backend = backend
         self.loop = asyncio.get_running_loop()
         self.period = 1.0 / opts.rate_hz
+        # --fixed-batch: a growth capped at the batch it starts with
         self.growth = BatchGrowth(opts.batch_ticks, GrowthOptions.at_rate(
-            opts.rate_hz, own_ticks=opts.rig == "sim")) if opts.grow_batch else None
-        self.batch = opts.batch_ticks
+            opts.rate_hz, own_ticks=opts.rig == "sim",
+            max_batch=codec.MAX_BATCH if opts.grow_batch else opts.batch_ticks))
         self.wake_every = opts.batch_ticks if opts.rig == "sim" else 1
         self.status_every = max(1, round(opts.rate_hz / STATUS_RATE_HZ))
         self.n_ticks = (max(1, round(opts.duration_s * opts.rate_hz))
@@ -274,7 +275,7 @@ class _Run:
         if opts.control:
             self.subs.append(subscribe_to_queue(session, keys.command_wildcard(ns), self.loop,
                                                 self._on_command))
-        if self.growth is not None:
+        if opts.grow_batch:
             self.subs.append(subscribe_to_queue(session, keys.load_wildcard(ns), self.loop,
                                                 self._on_load))
 
@@ -325,7 +326,7 @@ class _Run:
             self.rejects.add("load: unknown agent", item.key)
             return
         msg = codec.decode_or_count("load", item.payload, self.rejects, item.key)
-        if msg is not None and self.growth is not None:
+        if msg is not None:
             self.growth.agent_load(self.last_k, agent, msg["late"], msg["b"],
                                    msg["k"] - msg["n"] + 1)
 
@@ -483,8 +484,7 @@ class _Run:
         wake_deadline = deadline + (self.wake_every - 1 - k % self.wake_every) * self.period
         late = self.counts.record(time.monotonic() - wake_deadline,
                                   0.5 * self.period * self.wake_every)
-        if self.growth is not None:
-            self.growth.tick_done(k, late)
+        self.growth.tick_done(k, late)
         if k % self.status_every == 0:
             self.publish_status("running")
         if fault is not None and not self.failed:
@@ -495,9 +495,7 @@ class _Run:
 
     def _batch_at(self, k: int) -> int:
         """Tick k's batch (`hardware.batch_growth`); the simulated rig wakes once per batch."""
-        if self.growth is None:
-            return self.batch
-        b = self.batch = self.growth.batch_for(k)
+        b = self.growth.batch_for(k)
         if self.wake_every > 1:  # the simulated rig on its loop's timer (tick_loop)
             self.wake_every = b
         return b
@@ -539,9 +537,9 @@ class _Run:
             "rig": self.opts.rig, **status,
             "v": 1, "k": self.last_k, "t": self.last_t,
             "ticks": self.counts.ticks, "late_ticks": self.counts.late, "state": state,
-            "cpu_s": time.process_time(), "batch": self.batch,
+            "cpu_s": time.process_time(), "batch": self.growth.batch,
         }
-        if self.growth is not None and self.growth.changes:
+        if self.growth.changes:
             msg["batch_changes"] = [{"k": k, "batch": b, "why": why}
                                     for k, b, why in self.growth.changes]
         if reason is not None:

@@ -335,7 +335,7 @@ def test_real_rig_configuration_errors_are_one_line(tmp_path, capsys):
 @pytest.mark.slow
 async def test_an_agent_that_falls_behind_gets_larger_batches(router_endpoint, peer, ns,
                                                                children):
-    """An agent's load report (a second of its ticks mostly late) makes the rig double its batch
+    """An agent's load report (a fifth of a second of its ticks late) makes the rig double its batch
     at the next tick aligned on it, once the start's settling is over; every measurement names
     its batch, so the agents follow. Bad reports are counted and change nothing."""
     seen = Collector(peer, ns)

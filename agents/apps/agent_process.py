@@ -280,7 +280,7 @@ class AgentNode:
                 self._report_load(*load)
 
     def _report_load(self, late: float, ticks: int, batch: int) -> None:
-        """Tell the rig that a second of our ticks was mostly late: it then sends larger
+        """Tell the rig that a fifth of a second of our ticks were late: it then sends larger
         batches, which cost less per tick (docs/design.md, "Overload")."""
         est = self.estimator
         log.warning("agent %d: %.0f %% of the last second's ticks late at batches of %d ticks",

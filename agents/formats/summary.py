@@ -75,7 +75,7 @@ def overload(summary: Mapping[str, Any]) -> list[str]:
     it kept up): more than OVERLOAD_LATE_FRACTION of its ticks late (an agent: later than a
     batch period after the measurement was published; the rig: later than half of its wake-up
     period, a tick or, simulated, a batch); or the rig had to send larger batches than the run
-    asked for (hardware.batch_growth: a second of its own or an agent's ticks mostly late)."""
+    asked for (hardware.batch_growth: a fifth of a second of an agent's or its own ticks late)."""
     found = []
     for agent, entry in sorted((summary.get("agents") or {}).items()):
         ticks, late = entry.get("ticks") or 0, entry.get("late_ticks") or 0
