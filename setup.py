@@ -1,6 +1,8 @@
 """Build hook: compile the hot paths with mypyc (metadata stays in pyproject.toml; this only adds
-extension modules): the estimator and the agent runtime with its delivery queues, and an agent process's
-receive, step and publish path (inbox, codec, wire format, latency histogram, the process loop).
+extension modules): the estimator and the agent runtime with its delivery queues, an agent process's
+receive, step and publish path (inbox, codec, wire format, latency histogram, the process loop), and
+the physics the simulated rig runs every tick (load, platform, excitation, forces, allocation,
+pose velocity: a third less of the rig's time per tick).
 
 The same type-annotated Python, compiled to C: faster replay and less CPU per live agent (the
 README's "How fast" and "Live" give the figures), with byte-identical output
@@ -22,7 +24,11 @@ from setuptools import setup
 HOT = [*sorted(glob("agents/estimator/*.py")), "agents/runtime/agent_runtime.py",
        "agents/runtime/latency.py", "transport/delivery.py", "agents/apps/agent_process.py",
        "agents/formats/wire.py", "transport/inbox.py", "transport/bridge.py", "transport/codec.py",
-       "transport/validators.py", "transport/checks.py"]
+       "transport/validators.py", "transport/checks.py",
+       # The simulated rig's physics, which it runs every tick (not hardware/sim/rig.py: its
+       # SimRig subclasses the interpreted RigBackend).
+       "hardware/sim/load.py", "hardware/sim/platform.py", "hardware/sim/excitation.py",
+       "hardware/forces.py", "hardware/allocation.py", "hardware/pose_velocity.py"]
 # Not transport/faults.py: compiled frozen dataclasses cannot be pickled (mypyc/mypyc#1213), and
 # a sweep started with the spawn method (macOS) pickles fault plans.
 

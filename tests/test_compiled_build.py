@@ -51,6 +51,29 @@ def test_the_receive_path_is_compiled(tmp_path: Path) -> None:
     assert len(out) == 4 and all(f.endswith(".so") for f in out), out
 
 
+RIG_TICKS = """
+from hardware.sim.rig import SimRig
+rig = SimRig([1, 2, 3, 4], "rospo", rate_hz=500.0, seed=5)
+for k in range(1500):
+    tick = rig.advance(k, k / 500.0, None)
+    print(k, [(a, m.f, m.vel, m.tau) for a, m in sorted(tick.meas.items())], tick.truth)
+"""
+
+
+def test_the_simulated_rigs_physics_is_compiled_and_gives_the_same_ticks(tmp_path: Path) -> None:
+    """The physics the simulated rig runs every tick loads compiled, and its `rospo` profile
+    (friction, actuator lags, mocap and servo sampling, the velocity tracker) gives the same
+    measurements and truth, to the last digit, as the source."""
+    out = python(["-c", "import hardware.sim.load as a, hardware.sim.platform as b, "
+                  "hardware.forces as c, hardware.pose_velocity as d; "
+                  "print(a.__file__, b.__file__, c.__file__, d.__file__)"],
+                 tmp_path, source=False).stdout.split()
+    assert len(out) == 4 and all(f.endswith(".so") for f in out), out
+    compiled = python(["-c", RIG_TICKS], tmp_path, source=False).stdout
+    assert compiled.count("\n") == 1500
+    assert compiled == python(["-c", RIG_TICKS], tmp_path, source=True).stdout
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("extra", [
     [],
@@ -61,8 +84,13 @@ def test_the_receive_path_is_compiled(tmp_path: Path) -> None:
 def test_compiled_and_source_replays_are_byte_identical(tmp_path: Path, extra: list[str]) -> None:
     assert ".so" in which_build(tmp_path, source=False)
     assert ".so" not in which_build(tmp_path, source=True)
-    run(["sim", "meas.csv", "--duration", "12s", "--noise", "0.005", "--seed", "3"], tmp_path,
-        source=True)
+    sim = ["sim", "meas.csv", "--duration", "12s", "--noise", "0.005", "--seed", "3",
+           "--load-friction", "rospo"]
+    run(sim, tmp_path, source=True)
+    if not extra:  # once: the load's physics compiled gives the same measurements
+        source_sim = (tmp_path / "meas.csv").read_bytes()
+        run(sim, tmp_path, source=False)
+        assert (tmp_path / "meas.csv").read_bytes() == source_sim
     outputs = []
     for source in (False, True):
         est, summary = f"est-{source}.csv", f"run-{source}.json"

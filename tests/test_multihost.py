@@ -70,7 +70,7 @@ def edge_errors(state: Any, agent: int) -> dict[str, float | None]:
     view = state.views[agent]
     est = view.estimate
     out: dict[str, float | None] = {}
-    truth = state.truths.get(est.k) if est is not None else None
+    truth = state.truth_at(est.k) if est is not None else None
     if est is None or truth is None:
         return out
     ci = truth.contacts[state.index[agent]]

@@ -75,7 +75,10 @@ class RunState:
         self.agents = agents
         self.index = {a: i for i, a in enumerate(agents)}
         self.views = {a: AgentView() for a in agents}
-        self.truths: OrderedDict[int, Truth] = OrderedDict()
+        # Raw truth messages, each turned into a Truth when first paired: estimates come at
+        # 100 Hz, truth at the tick rate, and converting every one was most of the
+        # supervisor's truth cost.
+        self._truths: OrderedDict[int, Truth | dict[str, Any]] = OrderedDict()
         self.status: dict[str, Any] = {}
         self.alive: set[str] = set()
         self.stops: list[dict[str, Any]] = []
@@ -87,13 +90,23 @@ class RunState:
         self.tracking = TrackingScore()
 
     def on_truth(self, msg: dict[str, Any]) -> None:
-        tr = truth_from_wire(msg)
-        self.truths[msg["k"]] = tr
-        self.rig_k, self.rig_t = msg["k"], msg["t"]
-        while len(self.truths) > TRUTH_HISTORY:
-            self.truths.popitem(last=False)
+        k = msg["k"]
+        self._truths[k] = msg
+        self.rig_k, self.rig_t = k, msg["t"]
+        while len(self._truths) > TRUTH_HISTORY:
+            self._truths.popitem(last=False)
         if self.desired:
-            self._track(tr)
+            tr = self.truth_at(k)
+            if tr is not None:
+                self._track(tr)
+
+    def truth_at(self, k: int) -> Truth | None:
+        """Tick k's truth, if still held."""
+        held = self._truths.get(k)
+        if held is None or isinstance(held, Truth):
+            return held
+        tr = self._truths[k] = truth_from_wire(held)
+        return tr
 
     def on_desired(self, agent: int, msg: dict[str, Any]) -> None:
         """An agent's `desired` message (closed loop): what it tracks and its phase."""
@@ -125,7 +138,7 @@ class RunState:
         view.estimate = est
         view.count += 1
         view.lat_ms = msg.get("lat_ms")
-        truth = self.truths.get(est.k)
+        truth = self.truth_at(est.k)
         if truth is not None and len(truth.z) == len(self.agents):
             view.add_errors(truth.t, estimate_errors(est, truth, self.index[agent]))
 
