@@ -25,8 +25,9 @@ HOT = [*sorted(glob("agents/estimator/*.py")), "agents/runtime/agent_runtime.py"
        "agents/runtime/latency.py", "transport/delivery.py", "agents/apps/agent_process.py",
        "agents/formats/wire.py", "transport/inbox.py", "transport/bridge.py", "transport/codec.py",
        "transport/validators.py", "transport/checks.py",
-       # The simulated rig's physics, which it runs every tick (not hardware/sim/rig.py: its
-       # SimRig subclasses the interpreted RigBackend).
+       # The simulated rig's physics, which it runs every tick. Not hardware/backend.py nor
+       # hardware/sim/rig.py: they take the agents' commands apart, and compiled, a command of
+       # the wrong type would raise a TypeError at the call instead of their CommandError.
        "hardware/sim/load.py", "hardware/sim/platform.py", "hardware/sim/excitation.py",
        "hardware/forces.py", "hardware/allocation.py", "hardware/pose_velocity.py"]
 # Not transport/faults.py: compiled frozen dataclasses cannot be pickled (mypyc/mypyc#1213), and
