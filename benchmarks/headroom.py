@@ -33,7 +33,7 @@ CASES = [
 ]
 TARGETS = {"noise-free": NOISE_FREE_TARGETS, "noisy": NOISY_TARGETS}
 P99_BOUND_MS = {"line4-busy1": 20.0, "ring16": 50.0}
-TOP_BIN_MS = 50.0  # the latency histogram's last bin: a p99 there means "50 ms or more"
+TOP_BIN_MS = 2000.0  # the latency histogram's last bin: a p99 there means "2 s or more"
 
 
 def run_case(name: str, topology: str, duration: float, busy: int, record: bool,

@@ -1,28 +1,40 @@
-"""A fixed-resolution latency histogram: O(1) to add, percentiles on demand, bounded memory."""
+"""A latency histogram: O(1) to add, percentiles on demand, bounded memory.
+
+10 µs bins up to 50 ms (a run that keeps up), then 1 ms bins up to 2 s, so that an overloaded
+run's percentiles are still numbers and not "50 ms or more".
+"""
 
 from __future__ import annotations
 
-BIN_S = 10e-6  # 10 µs resolution
-MAX_BINS = 5_000  # up to 50 ms; slower ones land in the last bin (the max is kept exactly)
+FINE_S = 10e-6
+FINE_BINS = 5_000  # 0 - 50 ms
+COARSE_S = 1e-3
+COARSE_BINS = 1_950  # 50 ms - 2 s; slower ones land in the last bin (the max is kept exactly)
+_FINE_TOP_S = FINE_BINS * FINE_S
 
 
 class LatencyHistogram:
     __slots__ = ("bins", "count", "max_s")
 
     def __init__(self) -> None:
-        self.bins = [0] * MAX_BINS
+        self.bins = [0] * (FINE_BINS + COARSE_BINS)
         self.count = 0
         self.max_s = 0.0
 
     def add(self, seconds: float) -> None:
-        i = int(seconds / BIN_S)
-        self.bins[0 if i < 0 else i if i < MAX_BINS else MAX_BINS - 1] += 1
+        i = int(seconds / FINE_S)
+        if i < 0:
+            i = 0
+        elif i >= FINE_BINS:
+            i = FINE_BINS + min(int((seconds - _FINE_TOP_S) / COARSE_S), COARSE_BINS - 1)
+        self.bins[i] += 1
         self.count += 1
         if seconds > self.max_s:
             self.max_s = seconds
 
     def percentile_ms(self, q: float) -> float | None:
-        """The q-th percentile (0-100) in ms, at the upper edge of its bin; None when empty."""
+        """The q-th percentile (0-100) in ms, at the upper edge of its bin (the maximum itself in
+        the last bin, or where that is lower); None when empty."""
         if not self.count:
             return None
         rank = max(1, int(q / 100.0 * self.count + 0.5))
@@ -30,7 +42,11 @@ class LatencyHistogram:
         for i, c in enumerate(self.bins):
             seen += c
             if seen >= rank:
-                return (i + 1) * BIN_S * 1e3
+                if i == FINE_BINS + COARSE_BINS - 1:
+                    return self.max_s * 1e3
+                edge = (i + 1) * FINE_S if i < FINE_BINS else \
+                    _FINE_TOP_S + (i - FINE_BINS + 1) * COARSE_S
+                return min(edge, self.max_s) * 1e3
         return self.max_s * 1e3
 
     def to_dict(self) -> dict[str, float | None]:
