@@ -53,3 +53,19 @@ def test_known_records_are_left_out_and_the_ledger_ends_the_same() -> None:
         assert [(i.first, i.last, i.total) for i in full.intervals()] == \
             [(i.first, i.last, i.total) for i in filtered.intervals()]
     assert left_out > 20  # the filter did work: relays repeat what is known
+
+
+def test_relaying_what_came_in_sends_the_same_bytes() -> None:
+    """A record decoded from a share and relayed again goes out in the wire form it came in
+    (kept, not rebuilt): the relay's payload is byte for byte that of building it afresh, also
+    after a newer record of the same origin replaced it."""
+    rng = random.Random(3)
+    for block in (50, 51, 52):
+        sent = _share(tuple(_record(a, block + a, rng) for a in range(1, 5)))
+        first = codec.encode("share", share_to_wire(sent))
+        got = share_from_wire(2, codec.decode("share", first))
+        relay = _share(got.ledger)
+        fresh = _share(tuple(Record(r.origin, r.block, r.epoch, r.sums, r.ready, dict(r.edges))
+                             for r in got.ledger))
+        assert codec.encode("share", share_to_wire(relay)) == first
+        assert codec.encode("share", share_to_wire(fresh)) == first

@@ -49,17 +49,30 @@ def share_to_wire(s: Share) -> dict[str, Any]:
     return msg
 
 
+# The wire form of the newest record seen per origin, with that record: a relay repeats every
+# origin's newest record, mostly ones that came in on the wire, so most of a relay is already in
+# wire form. Keyed by identity (a record is immutable), so a stale entry is only a miss.
+_wire_of: dict[int, tuple[Record, list[Any]]] = {}
+
+
 def record_to_wire(r: Record) -> list[Any]:
     """[origin, block, epoch, ready, sums flattened newest first, edges]."""
-    return [r.origin, r.block, r.epoch, r.ready, [c for s in r.sums for c in s],
+    held = _wire_of.get(r.origin)
+    if held is not None and held[0] is r:
+        return held[1]
+    item = [r.origin, r.block, r.epoch, r.ready, [c for s in r.sums for c in s],
             {str(j): None if e is None else [e[0], e[1]] for j, e in r.edges.items()}]
+    _wire_of[r.origin] = (r, item)
+    return item
 
 
 def record_from_wire(item: list[Any]) -> Record:
     origin, block, epoch, ready, flat, edges = item
     sums = tuple((flat[c], flat[c + 1], flat[c + 2]) for c in range(0, len(flat), 3))
-    return Record(origin, block, epoch, sums, ready,
-                  {int(j): None if e is None else (e[0], e[1]) for j, e in edges.items()})
+    r = Record(origin, block, epoch, sums, ready,
+               {int(j): None if e is None else (e[0], e[1]) for j, e in edges.items()})
+    _wire_of[origin] = (r, item)
+    return r
 
 
 def share_from_wire(sender: int, msg: Mapping[str, Any],
