@@ -9,7 +9,7 @@ one-message-per-tick design costs before any estimation. Then `agents up --topol
 each batch size. Both are measured the same way, from /proc, over a steady window of their run
 (start-up and shutdown left out): the cores all their processes used together (CPU seconds over
 wall seconds), and the ratio to the skeleton. The issue's bound: line4 at most half of the
-skeleton.
+skeleton. The skeleton runs before and after the `agents up` runs; their mean is the reference.
 """
 
 from __future__ import annotations
@@ -195,11 +195,18 @@ def main() -> None:
         return role_rig(args.endpoint, args.duration)
     if args.role == "agent":
         return role_agent(args.endpoint, args.duration, args.agent)
-    skel = skeleton(args.duration)
-    print(f"skeleton (one message per agent per tick, no estimator): {skel:.2f} cores",
+    # The skeleton before and after the runs, their mean the reference: on these machines its
+    # CPU has varied by a third between two runs minutes apart.
+    first = skeleton(args.duration)
+    print(f"skeleton (one message per agent per tick, no estimator): {first:.2f} cores",
           flush=True)
-    for batch in (int(b) for b in args.batches.split(",")):
-        cores, s = agents_up(args.duration, batch)
+    runs = [(batch, *agents_up(args.duration, batch))
+            for batch in (int(b) for b in args.batches.split(","))]
+    again = skeleton(args.duration)
+    skel = 0.5 * (first + again)
+    print(f"skeleton again: {again:.2f} cores; the reference below is their mean, {skel:.2f}",
+          flush=True)
+    for batch, cores, s in runs:
         total = sum(cores.values())
         lat = [a["latency_ms"]["p99"] for a in s["agents"].values()]
         late = [round(100 * a["late_ticks"] / max(1, a.get("ticks") or 1)) for a in

@@ -7,7 +7,8 @@ process's CPU from /proc over a steady window of the run (start-up and shutdown 
 cores of the whole process and of its main thread (the event loop: physics, messages, publishing),
 and CPU microseconds per tick. The rig's own late ticks come from the run summary. Run it from
 outside the source tree to measure a compiled install (`cd /tmp && .../python .../rig_cpu.py`):
-hardware/* is never compiled, but the codec and the Zenoh bridge it calls are.
+there the simulated rig's physics, the codec and the Zenoh bridge are compiled (setup.py), the
+hardware process's own loop is not.
 """
 
 from __future__ import annotations
