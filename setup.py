@@ -2,7 +2,7 @@
 extension modules): the estimator and the agent runtime with its delivery queues, an agent process's
 receive, step and publish path (inbox, codec, wire format, latency histogram, the process loop), and
 the physics the simulated rig runs every tick (load, platform, excitation, forces, allocation,
-pose velocity: a third less of the rig's time per tick).
+pose velocity).
 
 The same type-annotated Python, compiled to C: faster replay and less CPU per live agent (the
 README's "How fast" and "Live" give the figures), with byte-identical output
