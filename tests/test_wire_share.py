@@ -64,6 +64,8 @@ def test_relaying_what_came_in_sends_the_same_bytes() -> None:
         sent = _share(tuple(_record(a, block + a, rng) for a in range(1, 5)))
         first = codec.encode("share", share_to_wire(sent))
         got = share_from_wire(2, codec.decode("share", first))
+        assert [(r.origin, r.block, r.sums) for r in got.ledger] == \
+            [(r.origin, r.block, r.sums) for r in sent.ledger]  # not an older block's form
         relay = _share(got.ledger)
         fresh = _share(tuple(Record(r.origin, r.block, r.epoch, r.sums, r.ready, dict(r.edges))
                              for r in got.ledger))
