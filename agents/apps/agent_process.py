@@ -90,7 +90,9 @@ class AgentNode:
         cfg = opts.config or preset(opts.estimator).with_rate(opts.rate_hz)
         self.runtime = AgentRuntime(self.i, self.neighbours, topo.n, cfg, opts.plan,
                                     RuntimeOptions(silence_s=opts.silence_s, wait_s=opts.wait_s,
-                                                   batch_ticks=opts.batch_ticks))
+                                                   batch_ticks=opts.batch_ticks,
+                                                   # a second, as the rig's own window
+                                                   load_window_ticks=max(1, round(opts.rate_hz))))
         self.estimator = self.runtime.estimator
         ns = opts.namespace
         self.command_pub: Publisher | None = None

@@ -77,8 +77,8 @@ class RuntimeOptions:
     measurement that names its batch (`Measurement.batch`: the rig grew it under load) is
     stepped in that one."""
     load_window_ticks: int = 500
-    """Late ticks are judged over windows of this many stepped ticks (1 s at 500 Hz) for
-    `load_report`."""
+    """Late ticks are judged over windows of this many stepped ticks (1 s at 500 Hz; a live
+    agent uses a second at its rate) for `load_report`."""
     load_report_frac: float = 0.2
     """A window with at least this fraction of its ticks late is reported (`load_report`)."""
 
