@@ -34,7 +34,7 @@ def test_missing_counts_say_nothing() -> None:
     assert overload({}) == []
 
 
-def test_an_agent_reports_a_second_mostly_late_once() -> None:
+def test_an_agent_reports_a_second_a_fifth_late_once() -> None:
     """AgentRuntime.load_report: windows of `load_window_ticks` stepped ticks, late = more than a
     batch period after publication; a window with a fifth of them late is reported, once."""
     from agents.estimator import preset
