@@ -21,7 +21,7 @@ def _share(records: tuple[Record, ...]) -> Share:
                  ((1.0, 2.0, 0.5),), 0.4, 4, ledger=records)
 
 
-def _through_wire(share: Share, known: dict[int, Record] | None = None) -> Share:
+def _through_wire(share: Share, known: Ledger | None = None) -> Share:
     payload = codec.encode("share", share_to_wire(share))
     return share_from_wire(share.sender, codec.decode("share", payload), known)
 
@@ -45,7 +45,7 @@ def test_known_records_are_left_out_and_the_ledger_ends_the_same() -> None:
         # Each relay: every origin's record of some recent block, often one already known.
         relay = tuple(history[a][min(19, step // 3 + rng.randrange(-1, 2))] for a in range(2, 5))
         share = _share(relay)
-        whole, pruned = _through_wire(share), _through_wire(share, filtered.latest)
+        whole, pruned = _through_wire(share), _through_wire(share, filtered)
         left_out += len(whole.ledger) - len(pruned.ledger)
         assert full.merge(whole.ledger) == filtered.merge(pruned.ledger)
         assert {a: (r.block, r.sums) for a, r in full.latest.items()} == \

@@ -199,10 +199,9 @@ class AgentNode:
         rejects = self.neighbour_rejects[j]
         now = time.monotonic()
         ledger = self.runtime.estimator.ledger
-        known = ledger.latest if ledger is not None else None
         for msg in decode_batch_or_count("share", r.payload, rejects, r.key):
             try:
-                share = share_from_wire(j, msg, known)
+                share = share_from_wire(j, msg, ledger)
             except (ValueError, TypeError, KeyError) as exc:
                 rejects.add("bad share", str(exc))
                 continue

@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from itertools import chain
 
 from agents.estimator.planar import Vec2
 
@@ -97,8 +98,8 @@ class Ledger:
     """Agent `me`'s view of the team's records (n agents, blocks of `block_ticks` ticks)."""
 
     __slots__ = ("_boundary", "_coeffs", "_edge_values", "_graph", "_own_epoch", "_own_hist",
-                 "_paired", "_run", "_sums", "_team_coeffs", "block_ticks", "latest", "me", "n",
-                 "rejected", "window")
+                 "_paired", "_run", "_span", "_sums", "_team_coeffs", "block_ticks", "latest", "me",
+                 "n", "rejected", "window")
 
     def __init__(self, me: int, n_agents: int, *, block_ticks: int = 10, window: int = 4) -> None:
         self.me = me
@@ -108,6 +109,9 @@ class Ledger:
         self.latest: dict[int, Record] = {}
         self.rejected = 0
         self._sums: dict[int, dict[int, tuple[int, Sums]]] = {}  # origin -> block -> (epoch, S)
+        # origin -> [lowest, highest] block of its table: the table is gapless when it holds
+        # highest - lowest + 1 blocks, and a record then only adds blocks outside the span.
+        self._span: dict[int, list[int]] = {}
         self._edge_values: dict[tuple[int, int], dict[int, Vec2 | None]] = {}  # (a, b) -> block
         self._boundary: int | None = None
         self._run: list[float] = [0.0, 0.0, 0.0]
@@ -166,17 +170,63 @@ class Ledger:
                 for j, e in rec.edges.items():
                     self._add_edge_value(a, j, rec.block, e)
                 changed = True
-            table = self._sums.setdefault(a, {})
-            floor = self._boundary if self._boundary is not None else -1
-            for age, s in enumerate(rec.sums):
-                b = rec.block - age
-                if b >= floor and b not in table:
-                    table[b] = (rec.epoch, s)
-                    changed = True
-            if len(table) > _MAX_BLOCKS:  # an agent that stopped reporting holds everyone back
-                for old in sorted(table)[:len(table) - _MAX_BLOCKS]:
-                    del table[old]
+            if self._merge_sums(a, rec):
+                changed = True
         return changed
+
+    def _merge_sums(self, a: int, rec: Record) -> bool:
+        """The blocks of `rec`'s window that a's table lacks (at or after the boundary) go in.
+        A relay repeats the window of every agent, each block up to 2·window times, so on a
+        gapless table only the ages outside its span are looked at (an older record, as from
+        the longer way round a ring, adds nothing and costs nothing)."""
+        table = self._sums.setdefault(a, {})
+        floor = self._boundary if self._boundary is not None else -1
+        sums, top = rec.sums, rec.block
+        n = len(sums)
+        span = self._span.get(a)
+        if span is not None and span[1] - span[0] + 1 == len(table):
+            lo, hi = span
+            ages: Iterable[int] = chain(range(min(n, max(0, top - hi))),
+                                        range(max(0, top - lo + 1), n))
+        else:
+            ages = range(n)
+        changed = False
+        for age in ages:
+            b = top - age
+            if b < floor:
+                break  # ages only go further back
+            if b not in table:
+                table[b] = (rec.epoch, sums[age])
+                changed = True
+                if span is None:
+                    span = self._span[a] = [b, b]
+                elif b < span[0]:
+                    span[0] = b
+                elif b > span[1]:
+                    span[1] = b
+        if len(table) > _MAX_BLOCKS and span is not None:
+            # An agent that stopped reporting holds everyone back.
+            for old in sorted(table)[:len(table) - _MAX_BLOCKS]:
+                del table[old]
+            span[0] = min(table)
+        return changed
+
+    def holds(self, origin: int, epoch: int, block: int, n_sums: int) -> bool:
+        """Whether merging a valid record of `origin` (`epoch`, newest block `block`, `n_sums`
+        block sums) would change nothing: not newer than its latest, and every block of its
+        window that is still wanted already here. Lets a receiver skip decoding it."""
+        have = self.latest.get(origin)
+        if have is None or (epoch, block) > (have.epoch, have.block):
+            return False
+        if not 1 <= n_sums <= MAX_RECORD_BLOCKS or block - n_sums + 1 < epoch:
+            return False  # merge rejects it, and counts that
+        span = self._span.get(origin)
+        table = self._sums.get(origin)
+        if span is None or table is None or span[1] - span[0] + 1 != len(table):
+            return False
+        floor = self._boundary if self._boundary is not None else -1
+        oldest = max(block - n_sums + 1, floor)
+        return oldest > block or (span[0] <= oldest and block <= span[1])
 
     def _reject(self, rec: Record, reason: str) -> None:
         self.rejected += 1
@@ -199,12 +249,13 @@ class Ledger:
         if len(self._sums) < self.n:
             return []
         tables = list(self._sums.values())
-        top = min(max(t) for t in tables if t) if all(tables) else None
-        if top is None:
+        if not all(tables):
             return []
+        spans = [self._span[a] for a in self._sums]  # a table with blocks has a span
+        top = min(s[1] for s in spans)
         out: list[Interval] = []
         b0 = self._boundary
-        start = (min(min(t) for t in tables) if b0 is None else b0 + 1)
+        start = (min(s[0] for s in spans) if b0 is None else b0 + 1)
         for b in range(start, top + 1):
             if not all(b in t for t in tables):
                 continue
@@ -226,9 +277,10 @@ class Ledger:
             b0 = b
         if b0 is not None and b0 != self._boundary:
             self._boundary = b0
-            for t in tables:
-                for old in [x for x in t if x < b0]:
-                    del t[old]
+            for t, span in zip(tables, spans):
+                for old in range(span[0], b0):  # b0 is in every table: it is the new lowest
+                    t.pop(old, None)
+                span[0] = b0
         return out
 
     # -- team geometry ---------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ The estimator's `Share` carries its consensus states stage by stage; on the wire
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Protocol
 
 from agents.estimator.ledger import Record
 from agents.estimator.messages import Estimate, Measurement, Share
@@ -75,14 +75,20 @@ def record_from_wire(item: list[Any]) -> Record:
     return r
 
 
+class HeldRecords(Protocol):
+    """What a receiver already has of the team's records (`Ledger.holds`)."""
+
+    def holds(self, origin: int, epoch: int, block: int, n_sums: int) -> bool: ...
+
+
 def share_from_wire(sender: int, msg: Mapping[str, Any],
-                    known: Mapping[int, Record] | None = None) -> Share:
+                    known: HeldRecords | None = None) -> Share:
     """The inverse of `share_to_wire`. The codec has validated the types (numbers are finite,
     vectors have two), so this only reshapes; it runs once per batch per neighbour pair.
 
-    `known`: the receiver's newest record per origin (`Ledger.latest`). A relayed record equal
-    to it (same origin, epoch and block: the origin makes one record per block) is left out, as
-    merging it would change nothing — most of a relay, every relay repeating what is known."""
+    `known`: the receiver's ledger. A relayed record that merging would change nothing in (the
+    newest it has of that origin, or an older one whose blocks it has: most of a relay, every
+    relay repeating what is known) is left out undecoded."""
     stages: list[tuple[float, ...]] = []
     extra: dict[str, tuple[float, ...]] = {}
     xf, xeta = msg.get("xf"), msg.get("xeta")
@@ -118,7 +124,7 @@ def share_from_wire(sender: int, msg: Mapping[str, Any],
     z, vel = msg.get("z"), msg["vel"]
     records = msg.get("ledger")
     ledger = tuple(record_from_wire(item) for item in records
-                   if not (known and _is_known(item, known))) if records else ()
+                   if not (known is not None and _is_known(item, known))) if records else ()
     past = msg.get("past")
     return Share(sender, msg["k"], msg["t"], (vel[0], vel[1]), msg["deg"], zij,
                  None if z is None else (z[0], z[1]), tuple(stages), msg.get("omega"),
@@ -126,9 +132,9 @@ def share_from_wire(sender: int, msg: Mapping[str, Any],
                  tuple([(e[0], e[1], e[2]) for e in past]) if past else ())
 
 
-def _is_known(item: list[Any], known: Mapping[int, Record]) -> bool:
-    have = known.get(item[0])
-    return have is not None and have.block == item[1] and have.epoch == item[2]
+def _is_known(item: list[Any], known: HeldRecords) -> bool:
+    n_values = len(item[4])
+    return n_values % 3 == 0 and known.holds(item[0], item[2], item[1], n_values // 3)
 
 
 def _stage(value: Any, name: str, width: int | None) -> tuple[float, ...]:
