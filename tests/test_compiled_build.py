@@ -21,19 +21,33 @@ COMPILED = not agents.estimator.agent.__file__.endswith(".py")
 pytestmark = pytest.mark.skipif(not COMPILED, reason="the installed estimator is pure Python")
 
 
-def python(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
-    """`python ARGS` importing the compiled install, or (`source`) the checkout's .py files."""
+def _env(source: bool) -> dict[str, str]:
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)
     if source:
         env["PYTHONPATH"] = str(ROOT)
-    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True,
+    return env
+
+
+def python(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
+    """`python ARGS` importing the compiled install, or (`source`) the checkout's .py files."""
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=_env(source), capture_output=True,
                           text=True, timeout=300, check=True)
 
 
-def run(args: list[str], cwd: Path, *, source: bool) -> subprocess.CompletedProcess[str]:
-    """`agents ...` from the compiled install, or (`source`) from the checkout's .py files."""
-    return python(["-m", "agents", *args], cwd, source=source)
+def python_both(args: list[str], cwd: Path) -> tuple[str, str]:
+    """`python ARGS` compiled and from source at the same time (one core each): their stdout.
+    `{build}` in ARGS becomes "compiled" or "source"."""
+    procs = [subprocess.Popen([sys.executable, *(a.format(build=build) for a in args)], cwd=cwd,
+                              env=_env(build == "source"), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+             for build in ("compiled", "source")]
+    outs = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-2000:]
+        outs.append(out)
+    return outs[0], outs[1]
 
 
 def which_build(cwd: Path, *, source: bool) -> str:
@@ -69,9 +83,20 @@ def test_the_simulated_rigs_physics_is_compiled_and_gives_the_same_ticks(tmp_pat
                   "print(a.__file__, b.__file__, c.__file__, d.__file__)"],
                  tmp_path, source=False).stdout.split()
     assert len(out) == 4 and all(f.endswith(".so") for f in out), out
-    compiled = python(["-c", RIG_TICKS], tmp_path, source=False).stdout
+    compiled, source = python_both(["-c", RIG_TICKS], tmp_path)
     assert compiled.count("\n") == 1500
-    assert compiled == python(["-c", RIG_TICKS], tmp_path, source=True).stdout
+    assert compiled == source
+
+
+@pytest.fixture(scope="module")
+def measurements(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """12 s of line4 with friction, simulated by the source and by the compiled build: the load's
+    physics compiled gives the same measurements, to the byte."""
+    out = tmp_path_factory.mktemp("sim")
+    python_both(["-m", "agents", "sim", "meas-{build}.csv", "--duration", "12s", "--noise", "0.005",
+                 "--seed", "3", "--load-friction", "rospo"], out)
+    assert (out / "meas-compiled.csv").read_bytes() == (out / "meas-source.csv").read_bytes()
+    return out / "meas-source.csv"
 
 
 @pytest.mark.slow
@@ -81,22 +106,14 @@ def test_the_simulated_rigs_physics_is_compiled_and_gives_the_same_ticks(tmp_pat
     ["--consensus", "pi", "--drop", "0.1", "--delay", "8ms", "--jitter", "3ms", "--seed", "4"],
     ["--burst", "0.02,0.3", "--duplicate", "0.05", "--reorder", "--seed", "2"],
 ])
-def test_compiled_and_source_replays_are_byte_identical(tmp_path: Path, extra: list[str]) -> None:
+def test_compiled_and_source_replays_are_byte_identical(measurements: Path, tmp_path: Path,
+                                                        extra: list[str]) -> None:
     assert ".so" in which_build(tmp_path, source=False)
     assert ".so" not in which_build(tmp_path, source=True)
-    sim = ["sim", "meas.csv", "--duration", "12s", "--noise", "0.005", "--seed", "3",
-           "--load-friction", "rospo"]
-    run(sim, tmp_path, source=True)
-    if not extra:  # once: the load's physics compiled gives the same measurements
-        source_sim = (tmp_path / "meas.csv").read_bytes()
-        run(sim, tmp_path, source=False)
-        assert (tmp_path / "meas.csv").read_bytes() == source_sim
-    outputs = []
-    for source in (False, True):
-        est, summary = f"est-{source}.csv", f"run-{source}.json"
-        run(["replay", "meas.csv", "--out", est, "--summary", summary, *extra], tmp_path,
-            source=source)
-        outputs.append(((tmp_path / est).read_bytes(), (tmp_path / summary).read_text()))
+    python_both(["-m", "agents", "replay", str(measurements), "--out", "est-{build}.csv",
+                 "--summary", "run-{build}.json", *extra], tmp_path)
+    outputs = [((tmp_path / f"est-{b}.csv").read_bytes(), (tmp_path / f"run-{b}.json").read_text())
+               for b in ("compiled", "source")]
     (compiled_est, compiled_summary), (source_est, source_summary) = outputs
     assert compiled_est.count(b"\n") > 4 * 12 * 500
     assert compiled_est == source_est

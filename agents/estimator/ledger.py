@@ -165,7 +165,7 @@ class Ledger:
             if have is None and len(self.latest) >= self.n:
                 self._reject(rec, f"a {self.n + 1}th agent in a team of {self.n}")
                 continue
-            if have is None or (rec.epoch, rec.block) > (have.epoch, have.block):
+            if have is None or _newer(rec.epoch, rec.block, have):
                 self.latest[a] = rec
                 for j, e in rec.edges.items():
                     self._add_edge_value(a, j, rec.block, e)
@@ -216,7 +216,7 @@ class Ledger:
         block sums) would change nothing: not newer than its latest, and every block of its
         window that is still wanted already here. Lets a receiver skip decoding it."""
         have = self.latest.get(origin)
-        if have is None or (epoch, block) > (have.epoch, have.block):
+        if have is None or _newer(epoch, block, have):
             return False
         if not 1 <= n_sums <= MAX_RECORD_BLOCKS or block - n_sums + 1 < epoch:
             return False  # merge rejects it, and counts that
@@ -342,6 +342,12 @@ class Ledger:
                 return [], []
             values.append(both)
         return values, [{e: c.get(e, 0.0) for e in edges} for c in self._team_coeffs]
+
+
+def _newer(epoch: int, block: int, than: Record) -> bool:
+    """(epoch, block) after `than`'s, compared without building tuples (compiled, a tuple
+    comparison boxes all four)."""
+    return epoch > than.epoch or (epoch == than.epoch and block > than.block)
 
 
 def centroid_coefficients(me: int, agents: Sequence[int],
