@@ -1,6 +1,6 @@
 """The armed 60 s run on the emulated ROSPO rig: do the real drivers feed the estimator well enough?
 
-    python benchmarks/emulated_rig_accuracy.py [--duration 60] [--runs 1]
+    python benchmarks/emulated_rig_accuracy.py [--duration 60] [--runs 1] [--busy 0]
 
 Runs `agents up --topology line4 --rig rospo --rig-config deploy/rig/emulated.toml --arm`: the
 real tk3, servo and NatNet drivers against the emulated Flight-Ctrl and Arduino (pseudo-terminals)
@@ -9,6 +9,7 @@ and the emulated Motive (UDP on loopback), frictionless platform, motor data at 
 per agent, the worst error against the platform's physics over the last 5 s of the run
 (`error_max_last_5s` of the summary) next to issue 5's targets, and the timing that explains them:
 agents' late ticks and latency p99, stale neighbour shares, the hardware process's CPU.
+`--busy N` runs it beside N busy loops (`while True: pass`; one is half of a 2-core machine).
 """
 
 from __future__ import annotations
@@ -85,8 +86,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per run (default 60)")
     ap.add_argument("--runs", type=int, default=1, help="independent runs (default 1)")
+    ap.add_argument("--busy", type=int, default=0,
+                    help="busy loops beside each run (default 0; 1 takes half of a 2-core machine)")
     args = ap.parse_args()
-    results = [one_run(args.duration, r + 1) for r in range(args.runs)]
+    loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.busy)]
+    try:
+        results = [one_run(args.duration, r + 1) for r in range(args.runs)]
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
     print(f"{sum(results)}/{len(results)} runs within every target")
 
 

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 
 import pytest
+import zenoh
 
 from transport import codec, keys
 from transport.bridge import (
@@ -24,6 +25,7 @@ from transport.bridge import (
 )
 from transport.session import (
     TransportError,
+    client_config,
     free_tcp_port,
     open_session,
     peer_config,
@@ -69,6 +71,18 @@ def test_router_config_defaults():
     assert config.get_json("mode") == '"router"'
     assert config.get_json("listen/endpoints") == '["tcp/127.0.0.1:7447"]'
     assert config.get_json("scouting/multicast/enabled") == "false"
+
+
+def test_shared_memory_is_off_unless_a_config_file_names_it(tmp_path):
+    assert zenoh.Config().get_json("transport/shared_memory/enabled") == "true"  # Zenoh's own
+    for config in (peer_config(), router_config(), client_config(["tcp/127.0.0.1:7447"])):
+        assert config.get_json("transport/shared_memory/enabled") == "false"
+    silent = tmp_path / "silent.json5"
+    silent.write_text('{ mode: "peer" }')
+    assert peer_config(config_file=silent).get_json("transport/shared_memory/enabled") == "false"
+    on = tmp_path / "shm.json5"
+    on.write_text('{ mode: "peer", transport: { shared_memory: { enabled: true } } }')
+    assert peer_config(config_file=on).get_json("transport/shared_memory/enabled") == "true"
 
 
 async def test_config_file_session_talks_to_a_default_peer(tmp_path, router_endpoint, open_peer):

@@ -1,8 +1,9 @@
 """Zenoh session set-up (DESIGN.md, "Zenoh (contract)").
 
 Default deployment: the supervisor opens a **router** listening on ``tcp/127.0.0.1:7447``; every
-other process opens a **peer** connecting to it. Multicast scouting is off unless a config file
-(``--zenoh-config FILE``, JSON5) sets it; ``--connect EP`` (repeatable) adds endpoints.
+other process opens a **peer** connecting to it. Multicast scouting and shared memory are off
+unless a config file (``--zenoh-config FILE``, JSON5) sets them; ``--connect EP`` (repeatable)
+adds endpoints.
 
 Zenoh facts this module and its callers respect:
 
@@ -92,6 +93,12 @@ def _base_config(config_file: str | Path | None) -> zenoh.Config:
     if not _is_set(config, "scouting/multicast/enabled"):
         # Multicast scouting would join any other run on the LAN; the config file decides.
         _insert(config, "scouting/multicast/enabled", False)
+    if config_file is None or "shared_memory" not in Path(config_file).read_text(errors="replace"):
+        # Zenoh moves messages of 3 kB or more through a 16 MB shared-memory pool it maps on
+        # the first one: with ring:16's shares that was a page-faulting stall in every process
+        # at once, 0.5 s into the run (p99 87 against 45 ms without); these messages are a few
+        # kB, and a copy over loopback costs less. A config file that names it decides.
+        _insert(config, "transport/shared_memory/enabled", False)
     return config
 
 
