@@ -155,10 +155,7 @@ class Ledger:
             have = self.latest.get(a)
             if have is rec:
                 continue  # our own record relayed back, or a relay of one we have
-            # A window other than ours is fine (an agent of another --batch: for_batch); more
-            # than any configuration makes is not.
-            if not rec.sums or len(rec.sums) > MAX_RECORD_BLOCKS or \
-                    rec.block - len(rec.sums) + 1 < rec.epoch:
+            if not _valid_window(rec.epoch, rec.block, len(rec.sums)):
                 self._reject(rec, f"{len(rec.sums)} block sums (at most {MAX_RECORD_BLOCKS}) "
                                   f"from epoch {rec.epoch}")
                 continue
@@ -180,12 +177,13 @@ class Ledger:
         gapless table only the ages outside its span are looked at (an older record, as from
         the longer way round a ring, adds nothing and costs nothing)."""
         table = self._sums.setdefault(a, {})
-        floor = self._boundary if self._boundary is not None else -1
+        floor = self._floor()
         sums, top = rec.sums, rec.block
         n = len(sums)
         span = self._span.get(a)
-        if span is not None and span[1] - span[0] + 1 == len(table):
-            lo, hi = span
+        gapless = self._gapless_span(a)
+        if gapless is not None:
+            lo, hi = gapless
             ages: Iterable[int] = chain(range(min(n, max(0, top - hi))),
                                         range(max(0, top - lo + 1), n))
         else:
@@ -218,15 +216,25 @@ class Ledger:
         have = self.latest.get(origin)
         if have is None or _newer(epoch, block, have):
             return False
-        if not 1 <= n_sums <= MAX_RECORD_BLOCKS or block - n_sums + 1 < epoch:
+        if not _valid_window(epoch, block, n_sums):
             return False  # merge rejects it, and counts that
+        span = self._gapless_span(origin)
+        if span is None:
+            return False
+        oldest = max(block - n_sums + 1, self._floor())
+        return oldest > block or (span[0] <= oldest and block <= span[1])
+
+    def _floor(self) -> int:
+        """The oldest block still wanted: the last interval's boundary (-1 before the first)."""
+        return self._boundary if self._boundary is not None else -1
+
+    def _gapless_span(self, origin: int) -> list[int] | None:
+        """[lowest, highest] block of origin's table when it holds every block between them."""
         span = self._span.get(origin)
         table = self._sums.get(origin)
         if span is None or table is None or span[1] - span[0] + 1 != len(table):
-            return False
-        floor = self._boundary if self._boundary is not None else -1
-        oldest = max(block - n_sums + 1, floor)
-        return oldest > block or (span[0] <= oldest and block <= span[1])
+            return None
+        return span
 
     def _reject(self, rec: Record, reason: str) -> None:
         self.rejected += 1
@@ -342,6 +350,13 @@ class Ledger:
                 return [], []
             values.append(both)
         return values, [{e: c.get(e, 0.0) for e in edges} for c in self._team_coeffs]
+
+
+def _valid_window(epoch: int, block: int, n_sums: int) -> bool:
+    """A record's window of block sums as some configuration makes it: at least one, at most
+    `MAX_RECORD_BLOCKS`, none before its epoch (a window other than ours is fine: an agent of
+    another --batch, `EstimatorConfig.for_batch`)."""
+    return 1 <= n_sums <= MAX_RECORD_BLOCKS and block - n_sums + 1 >= epoch
 
 
 def _newer(epoch: int, block: int, than: Record) -> bool:
