@@ -5,10 +5,10 @@ It opens a Zenoh **peer** session, declares ``NS/alive/rig``, waits until every 
 line and exit status 3), then ticks at ``rate_hz``. At tick k (rig time ``t = k / rate_hz``) it
 asks its backend for a :class:`~hardware.backend.RigTick` and publishes one ``meas`` per agent on
 ``NS/rig/meas/<i>`` (with ``"wall"`` = ``time.time()`` at publish, for latency downstream), the
-``truth`` on ``NS/rig/truth`` and, every 1/10 s of rig time, the ``status`` on ``NS/rig/status``
-(with ``"ticks"`` published so far, ``"late_ticks"``, ``"state": "running"``, ``"cpu_s"`` the
-process's CPU time). In closed loop
-(``control``) the latest ``NS/agent/<i>/command`` of every agent goes to the backend.
+``truth`` on ``NS/rig/truth`` (in open loop, one sample every TRUTH_FLUSH_S of rig time)
+and, every 1/10 s of rig time, the ``status`` on ``NS/rig/status`` (with ``"ticks"`` published
+so far, ``"late_ticks"``, ``"state": "running"``, ``"cpu_s"`` the process's CPU time). In closed
+loop (``control``) the latest ``NS/agent/<i>/command`` of every agent goes to the backend.
 
 Timing — absolute deadlines ``T0 + k / rate_hz`` on ``time.monotonic()``, so the rig clock never
 drifts from the wall clock. ``asyncio.sleep`` alone wakes up to ~1 ms late (epoll rounds its
@@ -86,6 +86,10 @@ FLUSH_S = 0.1
 """Pause between the last messages and closing the session: Zenoh sends in the background, and
 closing at once can lose what was just put."""
 MAX_RATE_HZ = 10_000.0
+TRUTH_FLUSH_S = 0.05
+"""Open loop, the truth of the ticks goes out in one sample at most this often (rig time): it
+only feeds the supervisor's scoring and the recording, which keep each tick's truth. Closed
+loop, it goes with every batch of measurements: an oracle agent steers on it."""
 COMMAND_TIMEOUT_S = 0.1
 """A closed-loop command older than this (rig time) is replaced by 0 N."""
 _STOPPED = ForceCommand((0.0, 0.0), 1.0)
@@ -233,6 +237,8 @@ class _Run:
             max_batch=codec.MAX_BATCH if opts.grow_batch else opts.batch_ticks))
         self.wake_every = opts.batch_ticks if opts.rig == "sim" else 1
         self.status_every = max(1, round(opts.rate_hz / STATUS_RATE_HZ))
+        self.truth_ticks = 1 if opts.control else \
+            min(codec.MAX_BATCH, max(1, round(TRUTH_FLUSH_S * opts.rate_hz)))
         self.n_ticks = (max(1, round(opts.duration_s * opts.rate_hz))
                         if opts.duration_s is not None else None)
         self.rejects = codec.RejectCounter("hardware input")
@@ -475,7 +481,8 @@ class _Run:
             self.pending_truth.append({"v": 1, "k": k, "t": t, **rig_tick.truth})
         if k % b == b - 1:
             self.publish_measurements()
-            self.publish_truth()
+            if len(self.pending_truth) + b > self.truth_ticks:  # the next batch would overrun
+                self.publish_truth()
         self.last_k, self.last_t = k, t
         self.last_status = rig_tick.status
         fault = rig_tick.status.get("fault")

@@ -16,13 +16,14 @@ import time
 import uuid
 from collections import defaultdict
 from collections.abc import Callable, Iterator
+from itertools import accumulate
 from pathlib import Path
 from typing import Any
 
 import pytest
 import zenoh
 
-from hardware.process import EXIT_BAD_OPTIONS, HardwareOptions, main, run_hardware
+from hardware.process import EXIT_BAD_OPTIONS, TRUTH_FLUSH_S, HardwareOptions, main, run_hardware
 from transport import codec, keys
 from transport.bridge import Publisher, Received, declare_alive, subscribe_to_queue, watch_alive
 from transport.session import (
@@ -234,6 +235,8 @@ async def test_closed_loop_commands_set_the_forces(router_endpoint, peer, ns, ch
     stale = next(i for i, m in enumerate(ones) if i > first and m["f"] == [0.0, 0.0])
     assert all(m["f"] == [1.5, -0.5] for m in ones[first:stale])
     assert all(m["f"] == [0.0, 0.0] for m in ones[stale:])
+    # Closed loop: the truth with every batch (an oracle agent steers on it).
+    assert seen.samples["truth", None] == seen.samples["meas", 1]
     assert ones[stale]["k"] <= last_k + 0.1 * 500 + 60  # the timeout, and the last batch
     # Agent 3 asked for its turret to be left to the excitation (weight 0): neither 0 N nor
     # its (ignored) force while its command was fresh.
@@ -266,8 +269,8 @@ async def test_batches_wake_on_the_loop_without_a_ticker_thread(router_endpoint,
                                                                 thread):
     """At --batch 1 a thread wakes the simulated rig's loop for every tick (µs resolution); with
     batches the loop's own timer does, once per batch (a thread handing every wake-up over was a
-    tenth of the process's CPU at --batch 8). Every tick still goes out, and a tick's truth in the
-    same sample as its measurements."""
+    tenth of the process's CPU at --batch 8). Every tick still goes out; the truth of whole
+    batches in one sample, as late as the next batch would take it past TRUTH_FLUSH_S."""
     seen = Collector(peer, ns)
     await asyncio.sleep(0.2)
     opts = HardwareOptions(namespace=ns, connect=(router_endpoint,), rate_hz=RATE_HZ,
@@ -282,8 +285,13 @@ async def test_batches_wake_on_the_loop_without_a_ticker_thread(router_endpoint,
     await asyncio.sleep(0.3)
     assert tickers == (1 if thread else 0)
     assert assert_every_tick(seen, (1, 2, 3)) == 100
-    assert seen.samples["truth", None] == seen.samples["meas", 1]
-    assert all(len(ks) == batch for ks in seen.samples["meas", 1])
+    meas, truth = seen.samples["meas", 1], seen.samples["truth", None]
+    assert all(len(ks) == batch for ks in meas)
+    assert [k for ks in truth for k in ks] == [k for ks in meas for k in ks]
+    assert set(accumulate(map(len, truth))) <= set(accumulate(map(len, meas)))  # whole batches
+    flush = round(TRUTH_FLUSH_S * RATE_HZ)
+    assert len(truth) < len(meas)
+    assert all(len(ks) <= flush and len(ks) + batch > flush for ks in truth[:-1])
     assert seen["status", None][-1]["ticks"] == 100
 
 

@@ -4,7 +4,9 @@ It subscribes only to its own measurement key and its neighbours' share keys (ne
 communication is enforced here: Zenoh's gossip makes the transport a full mesh), steps once per
 measurement, and publishes its share (one per batch of ticks: `AgentRuntime.outgoing`) and its
 estimate (every `estimate_every`-th tick: 100 Hz by default, what a table, a plot or a recording
-needs; every tick with 1), those of one wake-up together in one sample each. Each
+needs; every tick with 1). The shares of one wake-up go out in one sample; the estimates wait
+for one sample every ESTIMATE_FLUSH_S (they are telemetry: the table samples them four times a
+second, and each carries its own tick and latency). Each
 neighbour's messages pass through the fault model of link j→i at arrival (docs/design.md: faults
 apply at the receiver), judged on rig time so that scheduled partitions happen at the same tick
 as offline.
@@ -50,6 +52,12 @@ from transport.session import open_session, peer_config
 
 log = logging.getLogger(__name__)
 
+
+ESTIMATE_FLUSH_S = 0.05
+"""Estimates (and the health they carry) go out in one sample at most this often (s, wall
+clock): at --batch 8 a wake-up is 16 ms, and a sample per wake-up cost the agents and the
+supervisor a tenth of the run's CPU (README, "Live") for nothing a 4 Hz table or a recording
+needs sooner. Shares, which the estimator waits for, still leave on every wake-up."""
 
 DESIRED_EVERY = 10
 """A closed-loop agent publishes what it tracks every this many ticks (50 Hz at 500 Hz)."""
@@ -117,6 +125,8 @@ class AgentNode:
                                   for j in self.neighbours}
         self.last_health = 0.0
         self._desired_slot = -1
+        self._estimates: list[dict[str, Any]] = []  # computed, not yet published
+        self._estimates_since = 0.0
         self.stopped = False
         self.stop_reason = ""
 
@@ -165,6 +175,8 @@ class AgentNode:
                 self._dispatch(tag, item)
             now = time.monotonic()
             self._step_ready(now)
+            if self._estimates and now - self._estimates_since >= ESTIMATE_FLUSH_S:
+                self.flush_estimates()
             if now >= next_watch:
                 next_watch = now + self.WATCHDOG_S
                 runtime.check_silence(now)
@@ -275,10 +287,20 @@ class AgentNode:
             self._publish_batch(self.share_pub, shares)
             self._publish_command()
         if estimates:
-            self._publish_batch(self.estimate_pub, estimates)
+            if not self._estimates:
+                self._estimates_since = now
+            self._estimates += estimates
+            if now - self._estimates_since >= ESTIMATE_FLUSH_S:
+                self.flush_estimates()
             load = runtime.load_report()
             if load is not None:
                 self._report_load(*load)
+
+    def flush_estimates(self) -> None:
+        """Publish the estimates computed since the last sample, in one sample."""
+        if self._estimates:
+            self._publish_batch(self.estimate_pub, self._estimates)
+            self._estimates = []
 
     def _report_load(self, late: float, ticks: int, batch: int) -> None:
         """Tell the rig that a fifth of a second of our ticks were late: it then sends larger
@@ -370,6 +392,7 @@ def run_agent(opts: AgentOptions) -> int:
         log.info("agent %d up: neighbours %s", opts.agent, list(node.neighbours))
         try:
             node.run()
+            node.flush_estimates()
             # A last health report, so the supervisor's summary has the final counts.
             node.estimate_pub.put({**_last_estimate(node), "health": node.health(), "final": True})
         finally:

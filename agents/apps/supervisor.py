@@ -66,6 +66,8 @@ log = logging.getLogger(__name__)
 # A stop must be quick on a loaded machine (Ctrl-C: everything gone within 2 s): the recording
 # writes what arrived before the stop for at most this long, and counts the rest as dropped.
 RECORD_STOP_BUDGET_S = 0.5
+MAX_WAITING_ESTIMATES = 20_000
+"""Estimates held back for their tick's truth at most (a rig that stopped sending truth)."""
 # A split run's supervisor without the hardware process stops when the rig's liveliness token has
 # been gone this long (its machine is down or cut off; a short outage is survived).
 RIG_GONE_S = 15.0
@@ -456,13 +458,13 @@ class Supervisor:
                               "(its machine is down or cut off)")
 
     # -- the end -----------------------------------------------------------------------------------
-    def _poll(self) -> None:
+    def _poll(self, final: bool = False) -> None:
         if self._feed is not None:
-            self._feed.poll()
+            self._feed.poll(final)
 
     def summary(self) -> dict[str, Any]:
         o = self.opts
-        self._poll()  # the agents' final reports
+        self._poll(final=True)  # the agents' final reports
         restarts = {a: child.restarts for a in o.topology.agents
                     if (child := self.children.get(f"agent {a}")) is not None}
         # A split run's supervisor summarizes its own agents (`agents watch` the whole team).
@@ -528,7 +530,7 @@ class RunFeed:
         self._estimates = PolledSubscription(session, keys.estimate_wildcard(ns))
         self._desired = PolledSubscription(session, keys.desired_wildcard(ns))
         self._take_desired = self._decoded("desired", self._on_desired)
-        self._take_estimate = self._decoded("estimate", self._on_estimate)
+        self._waiting: list[tuple[int, dict[str, Any]]] = []  # estimates ahead of the truth
         self._subs: list[Subscription] = [
             subscribe_to_queue(session, keys.status_key(ns), loop,
                                self._decoded("status", lambda r, m: state.on_status(m))),
@@ -550,15 +552,28 @@ class RunFeed:
         except keys.KeyExprError:
             return None
 
-    def poll(self) -> None:
+    def poll(self, final: bool = False) -> None:
         """Take in everything that arrived since the last poll. Estimates are taken out before
-        the truth and applied after it, so that every estimate finds its tick's truth."""
-        estimates: list[Received] = []
-        self._estimates.poll(estimates.append)
+        the truth and applied after it, so that every estimate finds its tick's truth; one
+        newer than the newest truth (the rig sends truth less often than the agents send
+        estimates: hardware.process.TRUTH_FLUSH_S) waits for the next poll, unless `final`."""
+        fresh: list[Received] = []
+        self._estimates.poll(fresh.append)
         self._truth.poll(self._truth_batch)
         self._desired.poll(self._take_desired)
-        for r in estimates:
-            self._take_estimate(r)
+        waiting, self._waiting = self._waiting, []
+        for r in fresh:
+            agent = self._agent_of(r)
+            for msg in codec.decode_batch_or_count("estimate", r.payload, self.rejects, r.key):
+                if agent is not None:
+                    waiting.append((agent, msg))
+        newest = self.state.rig_k
+        for agent, msg in waiting:
+            if (not final and newest is not None and msg["k"] > newest
+                    and len(self._waiting) < MAX_WAITING_ESTIMATES):
+                self._waiting.append((agent, msg))
+            else:
+                self.state.on_estimate(agent, msg)
 
     def _truth_batch(self, r: Received) -> None:
         msgs = codec.decode_batch_or_count("truth", r.payload, self.rejects, r.key)
@@ -567,11 +582,6 @@ class RunFeed:
         else:
             for msg in msgs:
                 self.state.on_truth(msg)
-
-    def _on_estimate(self, r: Received, msg: dict[str, Any]) -> None:
-        agent = self._agent_of(r)
-        if agent is not None:
-            self.state.on_estimate(agent, msg)
 
     def _on_desired(self, r: Received, msg: dict[str, Any]) -> None:
         agent = self._agent_of(r)

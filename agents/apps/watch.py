@@ -67,7 +67,7 @@ class Watcher:
         self.state = RunState(opts.topology.agents)
         self.rejects = codec.RejectCounter("watch")
         self.stop_reason: str | None = None
-        self.batch_ticks = 0  # the largest truth batch seen: the run's ticks per message
+        self.batch_ticks = 0  # the smallest batch in the rig's status: the run's --batch
         self._last_truth: float | None = None
         self._interrupts = 0
         self._feed: RunFeed | None = None
@@ -81,7 +81,6 @@ class Watcher:
 
     def _on_truth(self, msgs: list[dict[str, Any]]) -> None:
         self._last_truth = time.monotonic()
-        self.batch_ticks = max(self.batch_ticks, len(msgs))
         for msg in msgs:
             self.state.on_truth(msg)
 
@@ -114,6 +113,9 @@ class Watcher:
 
     def _check_end(self) -> None:
         st = self.state
+        batch = st.status.get("batch")
+        if type(batch) is int and batch >= 1:  # batches only grow: the first is the run's
+            self.batch_ticks = min(self.batch_ticks or batch, batch)
         if st.stop_requested is not None:
             self.request_stop(f"run stopped: {st.stop_requested}")
         elif st.status.get("state") == "stopped":
@@ -150,7 +152,7 @@ class Watcher:
                     await asyncio.sleep(FINAL_REPORTS_S)
             finally:
                 if self._feed is not None:
-                    self._feed.poll()  # the agents' final reports
+                    self._feed.poll(final=True)  # the agents' final reports
                 config = self.config_record() | {"started": config["started"]}
                 summary = team_summary(self.state, config, o.topology.agents, {})
                 summary.update({"stopped": self.stop_reason, "watch_rejected": self.rejects.total,
