@@ -222,6 +222,7 @@ def test_every_missing_required_field_is_named(kind, name):
 # A value of the wrong type for each type name (and one more for the numeric ones).
 _WRONG_VALUES = {
     "version": [2, "1", True, 1.0],
+    "share_version": [2, 4, "3", True, 3.0],
     "int": ["3", 1.5, True],
     "tick": [-1, 1.5, "3", False],
     "pos_int": [0, -2, 1.0, True],
@@ -242,6 +243,7 @@ _WRONG_VALUES = {
                 [[1, 5, 6, True, [1.0, 2.0, 3.0], {}]],  # epoch after the block
                 [[1, 5, 0, 1, [1.0, 2.0, 3.0], {}]], [[1, 5, 0, True, [], {}]],
                 [[1, 5, 0, True, [1.0, 2.0, 3.0], {"2": [1.0]}]], [[1, 5, 0, True]],
+                [[1, 5, 0, True, b"\0" * 23, {}]], [[1, 5, 0, True, b"", {}]],  # not whole blocks
                 {"1": [1, 5, 0, True, [1.0, 2.0, 3.0], {}]}],
     "tick_vels": [[[1, 0.0]], [[-1, 0.0, 0.0]], [[1.5, 0.0, 0.0]], [[1, "x", 0.0]],
                   [[1, math.inf, 0.0]], [[True, 0.0, 0.0]], [1, 0.0, 0.0], {"1": [0.0, 0.0]},

@@ -3,11 +3,17 @@ the receiver already has is left out, and that changes nothing in the receiver's
 
 from __future__ import annotations
 
+import json
+import math
 import random
+import struct
+
+import msgpack
+import pytest
 
 from agents.estimator.ledger import Ledger, Record
 from agents.estimator.messages import Share
-from agents.formats.wire import share_from_wire, share_to_wire
+from agents.formats.wire import share_as_version_1, share_from_wire, share_to_wire
 from transport import codec
 
 
@@ -71,3 +77,51 @@ def test_relaying_what_came_in_sends_the_same_bytes() -> None:
                              for r in got.ledger))
         assert codec.encode("share", share_to_wire(relay)) == first
         assert codec.encode("share", share_to_wire(fresh)) == first
+
+
+def _ledger_view(share: Share) -> list[tuple]:
+    return [(r.origin, r.block, r.epoch, r.sums, r.ready, r.edges) for r in share.ledger]
+
+
+def test_ledger_sums_travel_packed_and_version_1_lists_still_read() -> None:
+    """Share version 3 packs each record's sums as float64 bytes (exact); a version-1 share,
+    as older agents sent and recordings store, with the sums as lists reads the same."""
+    rng = random.Random(3)
+    sent = _share(tuple(_record(a, 40 + a, rng) for a in range(1, 5)))
+    wire = codec.decode("share", codec.encode("share", share_to_wire(sent)))
+    assert wire["v"] == codec.PACKED_SHARE_VERSION
+    assert all(type(item[4]) is bytes and len(item[4]) == 4 * 24 for item in wire["ledger"])
+    v1 = share_as_version_1(wire)
+    assert v1["v"] == 1 and all(type(item[4]) is list for item in v1["ledger"])
+    json.dumps(v1)  # what a recording stores
+    from_v1 = share_from_wire(2, codec.decode("share", codec.encode("share", v1)))
+    assert _ledger_view(from_v1) == _ledger_view(share_from_wire(2, wire)) == _ledger_view(sent)
+    assert share_as_version_1(share_to_wire(_share(()))) == share_to_wire(_share(()))
+
+
+def test_a_packed_sum_that_is_not_finite_is_refused() -> None:
+    """The codec checks packed sums for whole blocks only; the unpacking refuses NaN and inf,
+    in a share and in what a recording would store."""
+    rng = random.Random(4)
+    for bad in (math.nan, math.inf, -math.inf):
+        wire = codec.decode("share", codec.encode("share", share_to_wire(
+            _share((_record(3, 7, rng),)))))
+        item = wire["ledger"][0]
+        item[4] = item[4][:24] + struct.pack("<d", bad) + item[4][32:]
+        wire = codec.decode("share", codec.encode("share", wire))  # the codec lets it through
+        with pytest.raises(ValueError, match="not finite"):
+            share_from_wire(2, wire)
+        with pytest.raises(ValueError, match="not finite"):
+            share_as_version_1(wire)
+
+
+def test_a_share_of_an_unknown_version_is_refused() -> None:
+    """Versions 1 and 3 are a share's; a meas stays at 1 (an older reader, whose check is
+    version 1 for every kind, refuses a packed share by its version, not by its sums)."""
+    rng = random.Random(5)
+    msg = share_to_wire(_share((_record(3, 7, rng),)))
+    with pytest.raises(codec.MessageError, match="unsupported version"):
+        codec.decode("share", msgpack.packb({**msg, "v": 4}))
+    meas = {**codec.example("meas"), "v": codec.PACKED_SHARE_VERSION}
+    with pytest.raises(codec.MessageError, match="unsupported version"):
+        codec.decode("meas", msgpack.packb(meas))

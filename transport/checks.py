@@ -119,8 +119,19 @@ def is_record(x: Any) -> bool:
     origin, block, epoch, ready, sums, edges = x
     return (is_int(origin) and origin >= 1 and is_int(block) and block >= 0
             and is_int(epoch) and 0 <= epoch <= block and type(ready) is bool
-            and is_float_list(sums) and len(sums) > 0 and len(sums) % 3 == 0
+            and (is_packed_sums(sums) or (is_float_list(sums) and len(sums) > 0
+                                          and len(sums) % 3 == 0))
             and is_id_map_vec2(edges))
+
+
+PACKED_SUM_BYTES: Final = 24
+"""A block's three sums packed as little-endian float64 (share version 3)."""
+
+
+def is_packed_sums(x: Any) -> bool:
+    """Packed block sums: whole blocks of PACKED_SUM_BYTES. Their finiteness is checked where
+    they are unpacked (agents.formats.wire), which a receiver skips for the records it holds."""
+    return type(x) is bytes and len(x) > 0 and len(x) % PACKED_SUM_BYTES == 0
 
 
 def is_records(x: Any) -> bool:

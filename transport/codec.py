@@ -45,6 +45,9 @@ log = logging.getLogger(__name__)
 
 # Final: compiled, the hot paths read these as constants, not as module-dict lookups.
 SCHEMA_VERSION: Final = 1
+PACKED_SHARE_VERSION: Final = 3
+"""A share whose ledger records carry their block sums packed (transport.checks.is_packed_sums):
+an older reader, which knows only lists of floats there, refuses it by its version."""
 BATCH_VERSION: Final = 2
 BATCH_KINDS = frozenset({"meas", "share", "truth", "estimate"})
 MAX_BATCH: Final = 64
@@ -98,6 +101,7 @@ def optional(type_: str, default: Any = _ABSENT) -> Field:
 #: Type names -> what they accept (the text is used in reasons and in the JSON schemas).
 TYPES: dict[str, str] = {
     "version": "schema version 1",
+    "share_version": "share schema version 1, or 3 (ledger sums packed)",
     "int": "int",
     "tick": "int >= 0",
     "pos_int": "int >= 1",
@@ -151,6 +155,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     },
     "share": {
         **_HEADER,
+        "v": required("share_version"),
         "vel": required("vec2"),  # i's contact velocity at tick k, m/s
         "deg": required("tick"),  # 0 while every edge is dropped
         "zij": required("id_map_vec2"),  # i's raw edge estimates toward each neighbour
@@ -452,6 +457,7 @@ _NUMBER = {"type": "number"}
 _VEC2 = {"type": "array", "items": _NUMBER, "minItems": 2, "maxItems": 2}
 _JSON_TYPES: dict[str, dict[str, Any]] = {
     "version": {"type": "integer", "const": SCHEMA_VERSION},
+    "share_version": {"type": "integer", "enum": [SCHEMA_VERSION, PACKED_SHARE_VERSION]},
     "int": {"type": "integer"},
     "tick": {"type": "integer", "minimum": 0},
     "pos_int": {"type": "integer", "minimum": 1},

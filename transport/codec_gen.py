@@ -31,6 +31,7 @@ TARGET = Path(__file__).with_name("validators.py")
 #: says.
 REFUSES: dict[str, str] = {
     "version": "not (type(x) is int and x == 1)",
+    "share_version": "not (type(x) is int and (x == 1 or x == 3))",
     "int": "not (type(x) is int or is_int(x))",
     "tick": "not ((type(x) is int or is_int(x)) and x >= 0)",
     "pos_int": "not ((type(x) is int or is_int(x)) and x >= 1)",
@@ -97,7 +98,7 @@ def _literal(value: Any) -> str:
 
 
 def _type_reason(name: str, spec: Field) -> str:
-    if spec.type == "version":
+    if spec.type in ("version", "share_version"):
         return "unsupported version"
     return f"field {name!r}: expected {TYPES[spec.type]}{' or null' if spec.nullable else ''}"
 

@@ -162,7 +162,7 @@ def validate_share(m: Any, fill: bool) -> str | None:
         x = m["v"]
     except KeyError:
         return "missing field 'v'"
-    if not (type(x) is int and x == 1):
+    if not (type(x) is int and (x == 1 or x == 3)):
         return "unsupported version"
     try:
         x = m["k"]

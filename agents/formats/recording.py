@@ -44,6 +44,7 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from agents.formats.wire import share_as_version_1
 from transport import codec, keys
 from transport.bridge import Received
 from transport.polled import PolledSubscription
@@ -373,6 +374,13 @@ class ZenohRecording:
             self.rejects.add(reason, item.key)
             self.recorder.write_rejected(item.key, reason, item.payload, item.rx_ns)
             return
+        if kind == "share":  # JSON has no bytes: packed ledger sums as lists (version 1)
+            try:
+                msgs = [share_as_version_1(msg) for msg in msgs]
+            except ValueError as exc:
+                self.rejects.add(f"share: {exc}", item.key)
+                self.recorder.write_rejected(item.key, f"share: {exc}", item.payload, item.rx_ns)
+                return
         for msg in msgs:  # a batch's ticks one by one: readers only ever see version 1
             self.recorder.write(item.key, kind, msg, item.rx_ns)
 

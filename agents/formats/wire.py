@@ -6,11 +6,13 @@ The estimator's `Share` carries its consensus states stage by stage; on the wire
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping
 from typing import Any, Protocol
 
 from agents.estimator.ledger import Record
 from agents.estimator.messages import Estimate, Measurement, Share
+from transport.codec import PACKED_SHARE_VERSION
 
 
 def _vec(v: Any) -> tuple[float, float] | None:
@@ -25,7 +27,8 @@ def measurement_from_wire(msg: Mapping[str, Any]) -> Measurement:
 def share_to_wire(s: Share) -> dict[str, Any]:
     cons = s.consensus
     msg: dict[str, Any] = {
-        "v": 1, "k": s.k, "t": s.t, "vel": list(s.vel), "deg": s.deg,
+        "v": PACKED_SHARE_VERSION if s.ledger else 1, "k": s.k, "t": s.t, "vel": list(s.vel),
+        "deg": s.deg,
         "zij": {str(j): None if z is None else [z[0], z[1]] for j, z in s.zij.items()},
         "z": None if s.z is None else [s.z[0], s.z[1]],
         "xf": [cons[0][0], cons[0][1]] if cons else None,
@@ -56,23 +59,53 @@ _wire_of: dict[int, tuple[Record, list[Any]]] = {}
 
 
 def record_to_wire(r: Record) -> list[Any]:
-    """[origin, block, epoch, ready, sums flattened newest first, edges]."""
+    """[origin, block, epoch, ready, sums, edges]: the sums flattened newest first and packed as
+    little-endian float64 (share version 3: one bytes object to decode, not a float per sum,
+    and a receiver leaves the records it holds packed)."""
     held = _wire_of.get(r.origin)
     if held is not None and held[0] is r:
         return held[1]
-    item = [r.origin, r.block, r.epoch, r.ready, [c for s in r.sums for c in s],
+    flat = [c for s in r.sums for c in s]
+    item = [r.origin, r.block, r.epoch, r.ready, struct.pack(f"<{len(flat)}d", *flat),
             {str(j): None if e is None else [e[0], e[1]] for j, e in r.edges.items()}]
     _wire_of[r.origin] = (r, item)
     return item
 
 
 def record_from_wire(item: list[Any]) -> Record:
+    """The inverse of `record_to_wire`, for packed sums and for the lists of floats of share
+    version 1. ValueError for a packed sum that is not finite (the codec checks the lists)."""
     origin, block, epoch, ready, flat, edges = item
+    if type(flat) is bytes:
+        flat = unpack_sums(flat)
     sums = tuple((flat[c], flat[c + 1], flat[c + 2]) for c in range(0, len(flat), 3))
     r = Record(origin, block, epoch, sums, ready,
                {int(j): None if e is None else (e[0], e[1]) for j, e in edges.items()})
     _wire_of[origin] = (r, item)
     return r
+
+
+def unpack_sums(packed: bytes) -> tuple[float, ...]:
+    """Packed block sums (transport.checks.is_packed_sums) as floats; ValueError if one is NaN
+    or infinite."""
+    values: tuple[float, ...] = struct.unpack(f"<{len(packed) // 8}d", packed)
+    for v in values:
+        if v - v != 0.0:
+            raise ValueError("a packed ledger sum is not finite")
+    return values
+
+
+def share_as_version_1(msg: dict[str, Any]) -> dict[str, Any]:
+    """A decoded share with its ledger sums as lists of floats (version 1), for a JSON
+    recording; ValueError if a packed sum is not finite."""
+    records = msg.get("ledger")
+    if msg.get("v") != PACKED_SHARE_VERSION and not records:
+        return msg
+    out = {**msg, "v": 1}
+    if records:
+        out["ledger"] = [[*item[:4], list(unpack_sums(item[4])), item[5]]
+                         if type(item[4]) is bytes else item for item in records]
+    return out
 
 
 class HeldRecords(Protocol):
@@ -133,7 +166,8 @@ def share_from_wire(sender: int, msg: Mapping[str, Any],
 
 
 def _is_known(item: list[Any], known: HeldRecords) -> bool:
-    n_values = len(item[4])
+    sums = item[4]
+    n_values = len(sums) // 8 if type(sums) is bytes else len(sums)
     return n_values % 3 == 0 and known.holds(item[0], item[2], item[1], n_values // 3)
 
 
