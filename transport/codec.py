@@ -10,8 +10,9 @@ JSON schemas the MCAP recorder stores (:func:`json_schema`).
 Rules shared by all kinds (unless a schema says otherwise):
 
 - the payload is a msgpack map with string keys, at most :data:`MAX_PAYLOAD_BYTES`;
-- ``"v"`` is the schema version, exactly ``1``; ``"k"`` the tick (int >= 0); ``"t"`` rig time in
-  seconds (finite);
+- ``"v"`` is the schema version, exactly ``1`` (a share: 1, or :data:`PACKED_SHARE_VERSION`
+  when its ledger sums are packed); ``"k"`` the tick (int >= 0); ``"t"`` rig time in seconds
+  (finite);
 - floats must be finite (an int is accepted where a float is expected); a ``vec2`` is a list of
   two finite numbers (world frame, SI units);
 - keys the schema does not know are kept untouched (forward compatibility);

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import socket
 import tempfile
@@ -222,11 +223,22 @@ def local_endpoint(listen: str) -> str:
     return listen
 
 
+ONE_IO_THREAD = "(rx: (handover: app), net: (handover: app), acc: (handover: app), " \
+    "tx: (handover: app))"
+"""Zenoh's runtimes (``ZENOH_RUNTIME``, read once per process when the first session opens) all
+on its one application thread. By default it runs five — two receiving, one sending, one for the
+network, one accepting — and a message woke three of them: at a few hundred messages a second
+per process that was a tenth of a line4 run's CPU (README, "Live"), for no latency gained. An
+environment that sets ``ZENOH_RUNTIME`` decides for itself."""
+
+
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """Open a Zenoh session; use the result as a context manager so that it gets closed.
 
     Raises :class:`TransportError` when Zenoh refuses (e.g. a listen port already in use).
     """
+    # Before the process's first session, and inherited by the processes it starts.
+    os.environ.setdefault("ZENOH_RUNTIME", ONE_IO_THREAD)
     try:
         session = zenoh.open(config)
     except zenoh.ZError as exc:
