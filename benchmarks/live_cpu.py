@@ -1,6 +1,6 @@
 """CPU of the live system against a bare messaging skeleton, in one run.
 
-    python benchmarks/live_cpu.py [--duration 20] [--batches 1,4,8]
+    python benchmarks/live_cpu.py [--duration 20] [--batches 1,4,8] [--one-thread-skeleton]
 
 The skeleton is line4 with no estimator: a Zenoh router, a rig process that publishes one
 msgpack measurement per agent per tick at 500 Hz, and four processes that each take their
@@ -10,6 +10,9 @@ each batch size. Both are measured the same way, from /proc, over a steady windo
 (start-up and shutdown left out): the cores all their processes used together (CPU seconds over
 wall seconds), and the ratio to the skeleton. The issue's bound: line4 at most half of the
 skeleton. The skeleton runs before and after the `agents up` runs; their mean is the reference.
+`agents up` runs Zenoh on one thread per process (transport.session.ONE_IO_THREAD), the skeleton
+with Zenoh's defaults, as the issue measured it; `--one-thread-skeleton` also runs the skeleton as
+`agents up` runs Zenoh, for the ratio that leaves that setting out.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from transport.session import free_tcp_port
+from transport.session import ONE_IO_THREAD, free_tcp_port
 
 RATE_HZ = 500.0
 LINE4 = {1: (2,), 2: (1, 3), 3: (2, 4), 4: (3,)}
@@ -100,14 +103,19 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def skeleton(duration: float) -> float:
-    """Cores used by the skeleton's processes over its ticking time."""
+def skeleton(duration: float, one_thread: bool = False) -> float:
+    """Cores used by the skeleton's processes over its ticking time; `one_thread`: with Zenoh on
+    one thread per process, as `agents up` runs it (transport.session.ONE_IO_THREAD)."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     me = [sys.executable, __file__, "--endpoint", endpoint, "--duration", str(duration)]
-    procs = [subprocess.Popen([*me, "--role", "router"])]
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if one_thread:
+        env["ZENOH_RUNTIME"] = ONE_IO_THREAD
+    procs = [subprocess.Popen([*me, "--role", "router"], env=env)]
     time.sleep(0.5)
-    procs += [subprocess.Popen([*me, "--role", "agent", "--agent", str(a)]) for a in LINE4]
-    procs.append(subprocess.Popen([*me, "--role", "rig"]))
+    procs += [subprocess.Popen([*me, "--role", "agent", "--agent", str(a)], env=env)
+              for a in LINE4]
+    procs.append(subprocess.Popen([*me, "--role", "rig"], env=env))
     time.sleep(1.1)  # the rig starts ticking after 1 s
     start = [cpu_s(p.pid) for p in procs]
     time.sleep(duration * 0.8)
@@ -185,6 +193,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--batches", default="1,4,8")
+    ap.add_argument("--one-thread-skeleton", action="store_true",
+                    help="also run the skeleton with Zenoh on one thread per process")
     ap.add_argument("--role", help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", help=argparse.SUPPRESS)
     ap.add_argument("--agent", type=int, help=argparse.SUPPRESS)
@@ -206,6 +216,11 @@ def main() -> None:
     skel = 0.5 * (first + again)
     print(f"skeleton again: {again:.2f} cores; the reference below is their mean, {skel:.2f}",
           flush=True)
+    if args.one_thread_skeleton:
+        tuned = skeleton(args.duration, one_thread=True)
+        ratios = ", ".join(f"{sum(c.values()) / tuned:.2f}" for _, c, _ in runs)
+        print(f"the skeleton with Zenoh on one thread per process, as agents up runs it: "
+              f"{tuned:.2f} cores; the runs below are {ratios} of it", flush=True)
     for batch, cores, s in runs:
         total = sum(cores.values())
         lat = [a["latency_ms"]["p99"] for a in s["agents"].values()]
