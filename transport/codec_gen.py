@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from transport import checks
-from transport.codec import _ABSENT, SCHEMAS, TYPES, Field
+from transport.codec import _ABSENT, PACKED_SHARE_VERSION, SCHEMA_VERSION, SCHEMAS, TYPES, Field
 
 TARGET = Path(__file__).with_name("validators.py")
 
@@ -31,7 +31,8 @@ TARGET = Path(__file__).with_name("validators.py")
 #: says.
 REFUSES: dict[str, str] = {
     "version": "not (type(x) is int and x == 1)",
-    "share_version": "not (type(x) is int and (x == 1 or x == 3))",
+    "share_version": (f"not (type(x) is int and (x == {SCHEMA_VERSION} "
+                      f"or x == {PACKED_SHARE_VERSION}))"),
     "int": "not (type(x) is int or is_int(x))",
     "tick": "not ((type(x) is int or is_int(x)) and x >= 0)",
     "pos_int": "not ((type(x) is int or is_int(x)) and x >= 1)",

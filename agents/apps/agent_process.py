@@ -289,9 +289,7 @@ class AgentNode:
         if estimates:
             if not self._estimates:
                 self._estimates_since = now
-            self._estimates += estimates
-            if now - self._estimates_since >= ESTIMATE_FLUSH_S:
-                self.flush_estimates()
+            self._estimates += estimates  # out from the loop (`run`), every ESTIMATE_FLUSH_S
             load = runtime.load_report()
             if load is not None:
                 self._report_load(*load)

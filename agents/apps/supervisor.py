@@ -531,6 +531,7 @@ class RunFeed:
         self._desired = PolledSubscription(session, keys.desired_wildcard(ns))
         self._take_desired = self._decoded("desired", self._on_desired)
         self._waiting: list[tuple[int, dict[str, Any]]] = []  # estimates ahead of the truth
+        self._take_estimate = self._decoded("estimate", self._on_estimate)
         self._subs: list[Subscription] = [
             subscribe_to_queue(session, keys.status_key(ns), loop,
                                self._decoded("status", lambda r, m: state.on_status(m))),
@@ -561,12 +562,9 @@ class RunFeed:
         self._estimates.poll(fresh.append)
         self._truth.poll(self._truth_batch)
         self._desired.poll(self._take_desired)
-        waiting, self._waiting = self._waiting, []
         for r in fresh:
-            agent = self._agent_of(r)
-            for msg in codec.decode_batch_or_count("estimate", r.payload, self.rejects, r.key):
-                if agent is not None:
-                    waiting.append((agent, msg))
+            self._take_estimate(r)  # after those that waited: in order
+        waiting, self._waiting = self._waiting, []
         newest = self.state.rig_k
         for agent, msg in waiting:
             if (not final and newest is not None and msg["k"] > newest
@@ -582,6 +580,11 @@ class RunFeed:
         else:
             for msg in msgs:
                 self.state.on_truth(msg)
+
+    def _on_estimate(self, r: Received, msg: dict[str, Any]) -> None:
+        agent = self._agent_of(r)
+        if agent is not None:
+            self._waiting.append((agent, msg))
 
     def _on_desired(self, r: Received, msg: dict[str, Any]) -> None:
         agent = self._agent_of(r)
