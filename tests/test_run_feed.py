@@ -1,21 +1,27 @@
 """The supervisor's feed (agents/apps/supervisor.py, RunFeed) over a real Zenoh router: the rig
 sends its truth less often than the agents send estimates (hardware.process.TRUTH_FLUSH_S), so
-an estimate that arrives before its tick's truth waits for it instead of going unscored."""
+an estimate that arrives before its tick's truth waits for it instead of going unscored; and the
+rig's stop message gives the run its reason even when the rig's exit is seen first."""
 
 from __future__ import annotations
 
 import asyncio
+import sys
+import time
 import uuid
 
 import pytest
 from test_run_state import AGENTS, estimate, truth_messages
 from waiting import eventually
 
-from agents.apps.supervisor import RunFeed
+from agents.apps.supervisor import RIG_REASON_WAIT_S, RunFeed, Supervisor, UpOptions
 from agents.formats.run_state import RunState
 from agents.formats.wire import estimate_to_wire
+from hardware.processes import ManagedProcess
+from topologies import load_topology
 from transport import codec, keys
 from transport.bridge import Publisher
+from transport.faults import FaultPlan
 
 pytestmark = pytest.mark.slow
 
@@ -52,3 +58,42 @@ async def test_an_estimate_ahead_of_the_truth_waits_for_it(open_peer) -> None:
         feed.poll(final=True)
         assert view.count == 13 and view.estimate.k == 70 and len(view.recent) == 12
     feed.close()
+
+
+async def _hardware_exits(sup: Supervisor) -> None:
+    child = ManagedProcess("hardware", [sys.executable, "-c", "pass"], max_restarts=0)
+    sup.children["hardware"] = child
+    child.start()
+    assert child.proc is not None
+    await asyncio.get_running_loop().run_in_executor(None, child.proc.wait)
+    sup._check_children()  # the exit is seen before any stop message
+    assert sup.stop_reason is None
+
+
+async def test_the_rigs_own_reason_ends_the_run_when_its_exit_is_seen_first(open_peer) -> None:
+    """The hardware process sends its stop message, then exits; when the supervisor sees the exit
+    before the message, the run still ends with the rig's reason, not a bare "rig stopped"."""
+    ns = f"end{uuid.uuid4().hex[:6]}"
+    rig, session = open_peer(), open_peer()
+    sup = Supervisor(UpOptions("line4", load_topology("line4"), FaultPlan(), namespace=ns))
+    sup._subscribe(session, asyncio.get_running_loop())
+    with Publisher(rig, keys.stop_key(ns), "stop") as stop_pub:
+        await asyncio.sleep(0.5)  # the subscription reaches the publisher
+        await _hardware_exits(sup)
+        stop_pub.put({"v": 1, "k": 15000, "t": 30.0, "reason": "duration reached"})
+        assert await eventually(lambda: sup.state.stop_requested is not None)
+        assert not await sup._watch_once(time.monotonic())
+    assert sup.stop_reason == "duration reached"
+    sup._feed.close()  # type: ignore[union-attr]
+
+
+async def test_a_rig_that_ends_without_a_word_stops_the_run(open_peer) -> None:
+    ns = f"end{uuid.uuid4().hex[:6]}"
+    sup = Supervisor(UpOptions("line4", load_topology("line4"), FaultPlan(), namespace=ns))
+    sup._subscribe(open_peer(), asyncio.get_running_loop())
+    await _hardware_exits(sup)
+    assert await sup._watch_once(time.monotonic())  # a round waits for the reason
+    await asyncio.sleep(RIG_REASON_WAIT_S)
+    assert not await sup._watch_once(time.monotonic())
+    assert sup.stop_reason == "rig stopped"
+    sup._feed.close()  # type: ignore[union-attr]

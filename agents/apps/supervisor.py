@@ -71,6 +71,9 @@ MAX_WAITING_ESTIMATES = 20_000
 # A split run's supervisor without the hardware process stops when the rig's liveliness token has
 # been gone this long (its machine is down or cut off; a short outage is survived).
 RIG_GONE_S = 15.0
+RIG_REASON_WAIT_S = 0.5
+"""After the hardware process ended by itself, its stop message (the run's reason) gets this long
+to arrive before the run stops as "rig stopped" (s)."""
 
 
 @dataclass
@@ -139,6 +142,7 @@ class Supervisor:
         self._rig_gone_since: float | None = None
         self._own_stop = False  # stopped for a reason of this machine (Ctrl-C, SIGTERM)
         self._ready_at: float | None = None  # every process of the team alive
+        self._rig_exited_at: float | None = None  # the hardware process ended by itself
 
     # -- children --------------------------------------------------------------------------------
     def _common(self) -> list[str]:
@@ -240,7 +244,9 @@ class Supervisor:
             what = describe_exit(code)
             if name == "hardware":
                 if code == 0:
-                    self.request_stop("rig stopped")
+                    # Its stop message (why: "duration reached") went out before it exited,
+                    # but may reach the loop after this round: `_watch_once` waits for it.
+                    self._rig_exited_at = time.monotonic()
                 else:
                     self.state.add_stop("rig", f"failed: {what}")
                     self.failed.append(f"{name}: {what}")
@@ -433,6 +439,9 @@ class Supervisor:
         self._check_children()
         if self.state.stop_requested is not None:
             self.request_stop(self.state.stop_requested)
+        elif self._rig_exited_at is not None \
+                and time.monotonic() - self._rig_exited_at > RIG_REASON_WAIT_S:
+            self.request_stop("rig stopped")
         if not self.opts.runs_hardware:
             # The rig is another machine's: stop with it; its duration is not ours to judge.
             self._follow_the_rig()
