@@ -30,7 +30,7 @@ TARGET = Path(__file__).with_name("validators.py")
 #: produces first. None has an ``or`` at the top, so that ``x is not None and <it>`` means what it
 #: says.
 REFUSES: dict[str, str] = {
-    "version": "not (type(x) is int and x == 1)",
+    "version": f"not (type(x) is int and x == {SCHEMA_VERSION})",
     "share_version": (f"not (type(x) is int and (x == {SCHEMA_VERSION} "
                       f"or x == {PACKED_SHARE_VERSION}))"),
     "int": "not (type(x) is int or is_int(x))",
