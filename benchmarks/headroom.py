@@ -7,9 +7,10 @@ Cases: line4 60 s with `--record` beside one busy loop (`python -c 'while 1: pas
 2-core machine), line:8 40 s on the whole machine, ring:16 30 s, line4 60 s beside three busy
 loops. Prints, per case: the worst agent's peak error over the last 5 s for each quantity against
 its target (noise-free, or the noisy-sensor targets where the issue allows them), the worst
-agent's measurement→share latency p99 and late ticks, the rig's late ticks, CPU (cores: CPU
-seconds over the run's rig time) of the supervisor, the rig and the agents, and whether the run
-said it was overloaded.
+agent's measurement→share latency p99 (from the batch's publication) and its measurement age
+p99 (from the tick's own deadline: the wait in the rig for the rest of the batch too), its late
+ticks, the rig's late ticks, CPU (cores: CPU seconds over the run's rig time) of the supervisor,
+the rig and the agents, and whether the run said it was overloaded.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ CASES = [
     ("line4-busy3", "line4", 60.0, 3, False, "noisy"),
 ]
 TARGETS = {"noise-free": NOISE_FREE_TARGETS, "noisy": NOISY_TARGETS}
-P99_BOUND_MS = {"line4-busy1": 20.0, "ring16": 50.0}
+P99_BOUND_MS = {"line4-busy1": 20.0, "line8": 20.0, "ring16": 50.0}
 TOP_BIN_MS = 2000.0  # the latency histogram's last bin: a p99 there means "2 s or more"
 
 
@@ -84,6 +85,7 @@ def report(name: str, s: dict, targets_name: str) -> None:
         mark = "ok" if v is not None and v <= bound else "MISSED"
         cells.append(f"{LABELS.get(q, q)} {_shown(q, v)} (target {_shown(q, bound)}) {mark}")
     p99 = max((e.get("latency_ms") or {}).get("p99", 0.0) for e in agents.values())
+    age99 = max((e.get("age_ms") or {}).get("p99") or 0.0 for e in agents.values())
     late = max(100.0 * (e.get("late_ticks") or 0) / max(e.get("ticks") or 1, 1)
                for e in agents.values())
     rig = s.get("rig") or {}
@@ -98,6 +100,10 @@ def report(name: str, s: dict, targets_name: str) -> None:
           + (f" (bound {bound:g} ms: {'ok' if p99 < min(bound, TOP_BIN_MS) else 'MISSED'})"
              if bound else "")
           + f"; agents late up to {late:.1f} % of ticks; rig late {rig_late:.1f} %")
+    print(f"  measurement age p99 (worst agent: from the tick's deadline, the wait for the rest of"
+          f" its batch included) {age99:.1f} ms"
+          + (f" (against {bound:g} ms: {'within' if age99 < bound else 'PAST IT'})"
+             if bound else ""))
     print(f"  CPU, cores: supervisor {s.get('supervisor_cpu_s', 0.0) / seconds:.2f}, "
           f"rig {(rig.get('cpu_s') or 0.0) / seconds:.2f}, agents "
           f"{min(agent_cpu) / seconds:.2f}-{max(agent_cpu) / seconds:.2f} each, "

@@ -224,13 +224,15 @@ def main() -> None:
     for batch, cores, s in runs:
         total = sum(cores.values())
         lat = [a["latency_ms"]["p99"] for a in s["agents"].values()]
+        age = [(a.get("age_ms") or {}).get("p99") or 0.0 for a in s["agents"].values()]
         late = [round(100 * a["late_ticks"] / max(1, a.get("ticks") or 1)) for a in
                 s["agents"].values()]
         agents = " ".join(f"{v:.3f}" for k, v in sorted(cores.items()) if k.startswith("agent"))
         print(f"agents up line4 --batch {batch}: {total:.2f} cores, {total / skel:.2f} of the "
               f"skeleton; supervisor {cores.get('supervisor', 0.0):.3f}, rig "
               f"{cores.get('rig', 0.0):.3f}, agents {agents}; p99 latency "
-              f"{max(v for v in lat if v is not None):.1f} ms; late % {late}", flush=True)
+              f"{max(v for v in lat if v is not None):.1f} ms (measurement age {max(age):.1f} ms);"
+              f" late % {late}", flush=True)
 
 if __name__ == "__main__":
     main()

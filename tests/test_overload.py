@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from agents.formats.summary import OVERLOAD_LATE_FRACTION, overload
 
 
@@ -61,3 +63,35 @@ def test_an_agent_reports_a_second_a_fifth_late_once() -> None:
     assert runtime.load_report() is None  # once
     second(4, 1008, batch=16)  # the rig grew the batch: late is now past 16 ticks
     assert runtime.load_report() is None
+
+
+def test_a_measurements_age_adds_the_ticks_it_waited_for_its_batch() -> None:
+    """AgentRuntime's `age_ms`: the publication → step latency plus (B − 1 − k mod B) ticks,
+    the wait in the rig for the rest of the batch, by the batch each measurement names."""
+    from agents.estimator import preset
+    from agents.estimator.messages import Measurement
+    from agents.runtime.agent_runtime import AgentRuntime, RuntimeOptions
+
+    runtime = AgentRuntime(1, (2,), 2, preset("default"),
+                           options=RuntimeOptions(batch_ticks=8, wait_s=0.0))
+    ts = runtime.ts
+    lat = 0.003  # 3 ms after each batch's publication
+
+    def step(k: int, batch: int) -> None:
+        runtime.measurement(Measurement(k, k * ts, (0.0, 0.0), (0.0, 0.0), 0.0, batch), k * ts)
+        held = runtime.next_step(k * ts + 1.0)
+        assert held is not None
+        runtime.step(held.meas)
+        runtime.latency_observed(lat)
+
+    for k in range(0, 800):  # batches of 8: ages 3 + 14, 12, ..., 0 ms, each 100 times
+        step(k, 8)
+    health = runtime.health()
+    assert health["latency_ms"]["max"] == pytest.approx(3.0)
+    age = health["age_ms"]
+    assert age["max"] == pytest.approx(3.0 + 7 * ts * 1e3)
+    # half of the ticks waited 3 ticks or less (0, 1, 2, 3 of 0..7)
+    assert age["p50"] == pytest.approx(3.0 + 3 * ts * 1e3, abs=0.011)
+    for k in range(800, 1600):  # the rig grew the batch to 32: up to 31 ticks of wait
+        step(k, 32)
+    assert runtime.health()["age_ms"]["max"] == pytest.approx(3.0 + 31 * ts * 1e3)

@@ -633,12 +633,13 @@ def team_summary(state: RunState, config: Mapping[str, Any], agents: Iterable[in
         h = view.health
         if view.estimate is None:
             entries[str(a)] = {"estimate": None, "error": None, "late_ticks": h.get(
-                "late_ticks"), "latency_ms": h.get("latency_ms"), "cpu_s": h.get("cpu_s"),
+                "late_ticks"), "latency_ms": h.get("latency_ms"), "age_ms": h.get("age_ms"),
+                "cpu_s": h.get("cpu_s"),
                 "restarts": restarts.get(a, 0), "rejected": h.get("rejected")}
             continue
         entries[str(a)] = agent_entry(
             view.estimate, st.errors_finite(a), late_ticks=h.get("late_ticks", 0),
-            latency_ms=h.get("latency_ms"), cpu_s=h.get("cpu_s"),
+            latency_ms=h.get("latency_ms"), age_ms=h.get("age_ms"), cpu_s=h.get("cpu_s"),
             restarts=restarts.get(a, 0), rejected=h.get("rejected", 0),
             ticks=h.get("ticks"), missed_ticks=h.get("missed_ticks"),
             neighbours=h.get("neighbours"), error_max_last_5s=view.peak_errors())

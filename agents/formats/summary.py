@@ -46,7 +46,7 @@ def clean(x: Any) -> Any:
 
 def agent_entry(e: Estimate, error: Mapping[str, float | None] | None, **health: Any) -> dict:
     entry: dict[str, Any] = {"estimate": estimate_dict(e), "error": dict(error) if error else None}
-    entry.update({"late_ticks": 0, "latency_ms": None, "cpu_s": None, "restarts": 0,
+    entry.update({"late_ticks": 0, "latency_ms": None, "age_ms": None, "cpu_s": None, "restarts": 0,
                   "rejected": 0})
     entry.update(health)
     return entry

@@ -112,6 +112,7 @@ class AgentRuntime:
         self.alive: set[int] = set()
         self.rejects = RejectCounter(f"agent {agent}")
         self.latency = LatencyHistogram()
+        self.age = LatencyHistogram()  # the measurement's age at its step: `latency_observed`
         self.ticks = 0
         self.late_ticks = 0
         self.missed_ticks = 0
@@ -120,6 +121,7 @@ class AgentRuntime:
         self.command: Command | None = None  # the controller's, for the tick just stepped
         self._pending: deque[Share] = deque()  # this batch's shares before its last tick
         self._step_batch = self.options.batch_ticks  # the batch of the tick last stepped
+        self._step_k = 0  # and that tick
         self._window_ticks = 0
         self._window_late = 0
         self._load: tuple[float, int] | None = None  # a window's late fraction and ticks
@@ -235,7 +237,7 @@ class AgentRuntime:
         """Step the estimator with ``meas`` and what the links have delivered by its time."""
         inbox = [msg for _, msg in self.deliveries.due(meas.t, self.batch_first(meas))]
         self.ticks += 1
-        self._step_batch = self.batch_of(meas)
+        self._step_batch, self._step_k = self.batch_of(meas), meas.k
         share, est = self.estimator.step(meas, inbox)  # type: ignore[arg-type]
         if self.control is not None:
             self.command = self.control.after_step(share, est)
@@ -272,8 +274,15 @@ class AgentRuntime:
     def latency_observed(self, seconds: float) -> bool:
         """The driver measured rig publication → our step for the last tick; whether it was
         late: more than a batch period (a batch's ticks are stepped one after the other once it
-        arrived)."""
+        arrived).
+
+        Also kept: the measurement's age at its step (s), `seconds` plus the ticks it waited in
+        the rig for the rest of its batch, (B − 1 − k mod B)·Ts: a batch goes out at its last
+        tick's deadline. The rig's own lateness past that deadline is in neither figure (the
+        rig counts it in its late ticks)."""
         self.latency.add(seconds)
+        b, k = self._step_batch, self._step_k
+        self.age.add(seconds + (b - 1 - k % b) * self.ts)
         late = seconds > self.ts * self._step_batch
         self.late_ticks += late
         self._window_late += late
@@ -319,7 +328,7 @@ class AgentRuntime:
         return {
             "ticks": self.ticks, "late_ticks": self.late_ticks, "missed_ticks": self.missed_ticks,
             "waits_expired": self.waits_expired,
-            "latency_ms": self.latency.to_dict(),
+            "latency_ms": self.latency.to_dict(), "age_ms": self.age.to_dict(),
             "rejected": self.rejects.total + sum(rejected.values()),
             "neighbours": {str(j): {"up": j not in self.down, "received": self.received[j],
                                     "stale": stale[j], "rejected": rejected.get(j, 0)}
