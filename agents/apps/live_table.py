@@ -33,7 +33,7 @@ def live_table(state: RunState, children: dict[str, ManagedProcess], title: str,
     split run or `agents watch`) is "up" while its liveliness token is."""
     table = Table(title=title, title_justify="left", expand=False)
     for col in ("agent", "tick", "phase", "ω", "ẑ_C", "J", "m", "friction β,K_c|b,K_ω", "err ω",
-                "err ẑ_C", "err J", "err m", "msg/s", "stale", "lat p99 ms", "up"):
+                "err ẑ_C", "err J", "err m", "msg/s", "stale", "lat|age p99 ms", "up"):
         table.add_column(col, justify="right")
     for a in state.agents:
         view = state.views[a]
@@ -41,7 +41,8 @@ def live_table(state: RunState, children: dict[str, ManagedProcess], title: str,
         err = view.errors or {}
         h = view.health
         stale = sum(n.get("stale", 0) for n in h.get("neighbours", {}).values())
-        lat = (h.get("latency_ms") or {}).get("p99")
+        # latency from the batch's publication | the measurement's age (from its tick)
+        lat, age = (h.get("latency_ms") or {}).get("p99"), (h.get("age_ms") or {}).get("p99")
         child = children.get(f"agent {a}")
         up = "yes" if child and child.running else "restarting" if child and not child.failed \
             else "no"
@@ -53,7 +54,8 @@ def live_table(state: RunState, children: dict[str, ManagedProcess], title: str,
             str(a), str(e.k) if e else "-", e.phase if e else "-", _f(e.omega if e else None),
             _v(e.z_c if e else None), _f(e.J if e else None), _f(e.m if e else None),
             _friction(e), _f(err.get("omega"), ".1e"), _f(err.get("z_c"), ".1e"), _f(err.get("J"), ".1e"),
-            _f(err.get("m"), ".1e"), f"{view.rate_hz:.0f}", str(stale), _f(lat, ".2f"), up)
+            _f(err.get("m"), ".1e"), f"{view.rate_hz:.0f}", str(stale),
+            f"{_f(lat, '.1f')}|{_f(age, '.1f')}", up)
     st = state.status
     rig = children.get("hardware")
     rotors = st.get("rotor_hz")
