@@ -146,16 +146,17 @@ def tree_cpu_s(pids: list[int]) -> dict[int, float]:
     return out
 
 
-def agents_up(duration: float, batch: int) -> tuple[dict[str, float], dict]:
+def agents_up(duration: float, batch: int, python: str = sys.executable
+              ) -> tuple[dict[str, float], dict]:
     """Cores used by each process of `agents up` line4 (the router is the supervisor's) over a
     steady window of its run — start-up and shutdown left out, as for the skeleton — and the
-    run's summary."""
+    run's summary; `python`: the interpreter (and so the installation) that runs it."""
     warm = 5.0  # imports, router, Zenoh discovery and the rig's first ticks
     if duration < warm + 6.0:
         raise SystemExit(f"--duration must be at least {warm + 6.0:.0f} s")
     with tempfile.TemporaryDirectory() as d:
         summary = Path(d) / "run.json"
-        proc = subprocess.Popen([sys.executable, "-m", "agents", "up", "--topology", "line4",
+        proc = subprocess.Popen([python, "-m", "agents", "up", "--topology", "line4",
                                  "--duration", f"{duration}s", "--batch", str(batch), "--summary",
                                  str(summary), "--namespace", f"cpu{batch}", "--listen",
                                  f"tcp/127.0.0.1:{free_tcp_port()}"],
