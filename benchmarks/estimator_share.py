@@ -55,6 +55,12 @@ def build_frozen_copy(where: Path) -> str:
     print("building the copy without estimator steps (compiled) ...", flush=True)
     subprocess.run([python, "-m", "pip", "install", "-q", str(src)], check=True,
                    stdout=subprocess.DEVNULL)
+    # A type error in the patch makes setup.py fall back to pure Python, twice as slow.
+    where_from = subprocess.run([python, "-c", "import agents.runtime.agent_runtime as m; "
+                                 "print(m.__file__)"], cwd=where, check=True, text=True,
+                                capture_output=True).stdout.strip()
+    if where_from.endswith(".py"):
+        raise SystemExit("the copy installed as pure Python: its mypyc build failed")
     return python
 
 
