@@ -8,7 +8,8 @@ and estimate are the previous tick's with its k, t and velocity. The relayed led
 changing too, so receivers skip them as well: the copy saves at least what the estimator costs.
 Then `agents up --topology line4` (default batch) runs with this installation and with the copy,
 interleaved A B B A, measured as `live_cpu.py` measures it, between two runs of its skeleton, and
-the script prints every run's cores, the means, their ratio and both against the skeleton.
+the script prints every run's cores, the means, their ratio and both against the skeleton. Run it
+with the compiled installation (`pip install .`), from outside the checkout, as `live_cpu.py`.
 """
 
 from __future__ import annotations
