@@ -283,7 +283,7 @@ class AgentRuntime:
         self.latency.add(seconds)
         b, k = self._step_batch, self._step_k
         self.age.add(seconds + (b - 1 - k % b) * self.ts)
-        late = seconds > self.ts * self._step_batch
+        late = seconds > self.ts * b
         self.late_ticks += late
         self._window_late += late
         self._window_ticks += 1
